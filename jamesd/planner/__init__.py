@@ -1,0 +1,1 @@
+"""jamesd.planner"""
