@@ -1,0 +1,456 @@
+"""Typed configuration of the robot and the daemon, James's defaults, TOML loading with strict validation.
+
+One place holds every tunable number. Each section is a frozen dataclass with documented defaults; a TOML file
+overrides any subset of them (``jamesd --config FILE``). Unknown keys, wrong types and out-of-range values are
+rejected with a :class:`ConfigError` naming the offending key (e.g. ``clik.k_bar``).
+
+Angles in the configuration are in degrees, lengths in metres, times in seconds unless the name says ``_ms``.
+
+Two angle conventions exist (see ``docs/model.md``):
+
+* the **model** joint angle ``q`` (deg): the convention of the URDF and of the paper's Table I;
+* the **board** angle (deg): what the motor boards' user degrees are, ``board = sign * q + offset``.
+  Encoder ticks then follow the controlboard rule ``ticks = (board + zero) * encoder``.
+
+The sign/offset defaults below are chosen so that Table I, mapped, lies inside the firmware limits of
+``james_arm2.ini``. **They must be confirmed against the real robot's calibration before first power-up.**
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown, of the wrong type or out of range; the message names the key."""
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """Position PID of one motor channel, in the firmware's integer units (``james_arm.ini`` [PIDS] order).
+
+    ``kp``/``kd``/``ki`` are multiplied into the tick error and right-shifted by ``scale`` (kr);
+    ``ilim`` bounds the integral and ``tlim`` the PWM output (1333 = 100 % duty); ``offset`` is added to it.
+    """
+
+    kp: int = 32
+    kd: int = 128
+    ki: int = 1
+    ilim: int = 1333
+    tlim: int = 1333
+    scale: int = 4
+    offset: int = 0
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    """One arm joint: where it lives on the bus, how its encoder counts, and its limits.
+
+    Attributes:
+        name: joint name in the URDF (``q0`` .. ``q3``).
+        board: CAN address of the motor board (1..15).
+        channel: motor channel on that board (0 or 1; bit 7 of data[0]).
+        encoder: encoder factor, ticks per board degree (``Encoder`` in james_arm.ini).
+        zero: controlboard zero, board degrees (``Zeros``): ``ticks = (board_deg + zero) * encoder``.
+        sign: +1 or -1 in ``board_deg = sign * q + offset``.
+        offset: board degrees at model q = 0.
+        q_min, q_max: joint range in model degrees (paper, Table I).
+        fw_min, fw_max: firmware limits in board degrees (james_arm2.ini ``Min``/``Max``).
+        pid: the board's position PID for this channel.
+    """
+
+    name: str
+    board: int
+    channel: int
+    encoder: float
+    zero: float
+    sign: int
+    offset: float
+    q_min: float
+    q_max: float
+    fw_min: float
+    fw_max: float
+    pid: PidGains = field(default_factory=PidGains)
+
+    def board_deg(self, q_deg: float) -> float:
+        """Model angle (deg) -> board angle (deg)."""
+        return self.sign * q_deg + self.offset
+
+    def model_deg(self, board_deg: float) -> float:
+        """Board angle (deg) -> model angle (deg)."""
+        return (board_deg - self.offset) * self.sign
+
+    def ticks(self, q_deg: float) -> float:
+        """Model angle (deg) -> encoder ticks (float; round at the wire)."""
+        return (self.board_deg(q_deg) + self.zero) * self.encoder
+
+    def q_from_ticks(self, ticks: float) -> float:
+        """Encoder ticks -> model angle (deg)."""
+        return self.model_deg(ticks / self.encoder - self.zero)
+
+
+def _james_joints() -> tuple[JointConfig, ...]:
+    # Board map, encoders, zeros and firmware limits: james_arm2.ini (facts §6). PIDs: james_arm.ini [PIDS]
+    # (j0-2: ki 1, j3: ki 4). Limits q_min/q_max: the paper's Table I. sign/offset: see the module docstring.
+    return (
+        JointConfig("q0", board=11, channel=0, encoder=1261.52, zero=0.0, sign=-1, offset=-30.0,
+                    q_min=-10.0, q_max=150.0, fw_min=-210.0, fw_max=0.0, pid=PidGains(ki=1)),
+        JointConfig("q1", board=11, channel=1, encoder=2523.04, zero=0.0, sign=+1, offset=45.0,
+                    q_min=-140.0, q_max=100.0, fw_min=-99.0, fw_max=150.0, pid=PidGains(ki=1)),
+        JointConfig("q2", board=12, channel=0, encoder=676.91, zero=0.0, sign=-1, offset=25.0,
+                    q_min=-115.0, q_max=30.0, fw_min=-15.0, fw_max=150.0, pid=PidGains(ki=1)),
+        JointConfig("q3", board=12, channel=1, encoder=3358.72, zero=0.0, sign=-1, offset=-10.0,
+                    q_min=0.0, q_max=100.0, fw_min=-120.0, fw_max=0.0, pid=PidGains(ki=4)),
+    )
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The arm: joints, firmware expectations and the emulator's start posture.
+
+    Attributes:
+        joints: the four used joints, in the daemon's order q0..q3 (Table I order = board joint order).
+        pc_address: the PC's CAN address (``CanMyAddress``).
+        firmware: expected board firmware generation: ``auto`` (fingerprint), ``g1`` or ``g2``.
+        vel_shift: VELOCITY_MOVE fixed-point shift (``[VELOCITY] Shifts``, default 4).
+        start_q_deg: the emulator's documented start posture, model degrees (inside the limits, not singular).
+    """
+
+    joints: tuple[JointConfig, ...] = field(default_factory=_james_joints)
+    pc_address: int = 0
+    firmware: str = "auto"
+    vel_shift: int = 4
+    start_q_deg: tuple[float, ...] = (30.0, -20.0, -30.0, 60.0)
+
+    @property
+    def q_min(self) -> tuple[float, ...]:
+        """Lower joint limits, model degrees."""
+        return tuple(j.q_min for j in self.joints)
+
+    @property
+    def q_max(self) -> tuple[float, ...]:
+        """Upper joint limits, model degrees."""
+        return tuple(j.q_max for j in self.joints)
+
+    @property
+    def boards(self) -> tuple[int, ...]:
+        """The CAN addresses of the boards that carry the joints, in first-seen order."""
+        return tuple(dict.fromkeys(j.board for j in self.joints))
+
+
+@dataclass(frozen=True)
+class CLIKConfig:
+    """Closed-loop inverse kinematics (paper section IV).
+
+    Attributes:
+        k_bar: maximum damping k̄ of the DLS inverse, eq. (7) (m^2 units of J J^T).
+        sigma_bar: singular-value threshold σ̄ below which damping starts, eq. (7) (m/rad).
+        ke: integral gain K_e of the PI regulator, eq. (9)-(10) (1/s^2).
+        tau_e: time constant τ_e of the regulator's zero (s); proportional gain is ke*tau_e (1/s).
+        integral_limit_m: bound on each component of ∫e dt (m·s), anti-windup.
+        null_gain: gain of the null-space joint-limit-avoidance velocity (1/s).
+    """
+
+    k_bar: float = 0.10
+    sigma_bar: float = 0.20
+    ke: float = 0.5
+    tau_e: float = 30.0
+    integral_limit_m: float = 0.02
+    null_gain: float = 0.5
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The last layer before the wire.
+
+    Attributes:
+        qd_max_deg_s: joint-velocity saturation (deg/s); never above ``qd_limit_deg_s``.
+        qd_limit_deg_s: the hard ceiling the configuration may not exceed (paper: ±25 deg/s).
+        limit_margin_deg: distance from a joint limit (deg) within which the command decelerates.
+        feedback_timeout_periods: broadcast periods without feedback from a board before a fault.
+    """
+
+    qd_max_deg_s: float = 25.0
+    qd_limit_deg_s: float = 25.0
+    limit_margin_deg: float = 5.0
+    feedback_timeout_periods: int = 3
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """The receding-horizon neural planner.
+
+    Attributes:
+        weights: path of the weights file (.npz); empty = the packaged default (``reach_rh.npz``).
+        resync_distance_m: re-sync the reference to the measured hand when they are farther apart (m).
+    """
+
+    weights: str = ""
+    resync_distance_m: float = 0.05
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The fixed-rate loop.
+
+    Attributes:
+        period_ms: control period (ms), 5..20.
+        realtime: try SCHED_FIFO, mlockall and gc.freeze after start-up (a warning when not permitted).
+        rt_priority: SCHED_FIFO priority (1..99).
+        status_interval_s: interval of the one-line status on the console (s); 0 disables it.
+    """
+
+    period_ms: float = 10.0
+    realtime: bool = True
+    rt_priority: int = 80
+    status_interval_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """The CAN bus and the board driver.
+
+    Attributes:
+        interface: python-can interface name (``socketcan``, ``pcan``, ``virtual``, ...).
+        channel: python-can channel (``can0``, ...).
+        bitrate: bit rate (bit/s); James's boards are hard-wired to 1 Mbit/s.
+        command_mode: ``auto`` (position streaming on G1, velocity on G2), ``position`` or ``velocity``.
+        lookahead_s: position-streaming look-ahead T_look (s): POSITION_MOVE goes to q + qdot*T_look.
+        vel_timeout_ms: G2 velocity watchdog SET_VEL_TIMEOUT (ms).
+        reply_timeout_s: how long a GET request waits for its reply (s).
+    """
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = 1_000_000
+    command_mode: str = "auto"
+    lookahead_s: float = 0.05
+    vel_timeout_ms: int = 50
+    reply_timeout_s: float = 0.02
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """Zenoh session and key expressions (see docs/zenoh.md).
+
+    Attributes:
+        mode: ``peer`` or ``client``.
+        listen: endpoints to listen on (default loopback only).
+        connect: endpoints to connect to (routers, other peers).
+        config_file: a Zenoh JSON5 configuration file; when set it is the base, listen/connect are added.
+        prefix: key prefix; the daemon uses PREFIX/target, PREFIX/state, PREFIX/command.
+        state_decimation: publish the state every Nth tick.
+        multicast_scouting: Zenoh multicast scouting (off by default: no traffic beyond the endpoints).
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    config_file: str = ""
+    prefix: str = "james/arm"
+    state_decimation: int = 1
+    multicast_scouting: bool = False
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything jamesd reads at start-up."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    clik: CLIKConfig = field(default_factory=CLIKConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    can: CanConfig = field(default_factory=CanConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Validation
+
+def validate(cfg: Config) -> Config:
+    """Check ranges and cross-field consistency; raise ConfigError naming the key. Returns ``cfg``."""
+    r = cfg.robot
+    if len(r.joints) != 4:
+        raise ConfigError(f"robot.joints: expected 4 joints, got {len(r.joints)}")
+    if len(r.start_q_deg) != len(r.joints):
+        raise ConfigError("robot.start_q_deg: needs one angle per joint")
+    if r.firmware not in ("auto", "g1", "g2"):
+        raise ConfigError(f"robot.firmware: must be auto, g1 or g2, not {r.firmware!r}")
+    if not 0 <= r.vel_shift <= 16:
+        raise ConfigError(f"robot.vel_shift: must be 0..16, not {r.vel_shift}")
+    if not 0 <= r.pc_address <= 15:
+        raise ConfigError(f"robot.pc_address: must be 0..15, not {r.pc_address}")
+    for i, j in enumerate(r.joints):
+        key = f"robot.joints[{i}]"
+        if not 1 <= j.board <= 15 or j.board == r.pc_address:
+            raise ConfigError(f"{key}.board: must be 1..15 and differ from the PC address, not {j.board}")
+        if j.channel not in (0, 1):
+            raise ConfigError(f"{key}.channel: must be 0 or 1, not {j.channel}")
+        if j.sign not in (-1, 1):
+            raise ConfigError(f"{key}.sign: must be +1 or -1, not {j.sign}")
+        if not (math.isfinite(j.encoder) and j.encoder > 0):
+            raise ConfigError(f"{key}.encoder: must be a positive number of ticks/deg, not {j.encoder}")
+        if not j.q_min < j.q_max:
+            raise ConfigError(f"{key}.q_min/q_max: q_min ({j.q_min}) must be below q_max ({j.q_max})")
+        lo, hi = sorted((j.board_deg(j.q_min), j.board_deg(j.q_max)))
+        if lo < j.fw_min or hi > j.fw_max:
+            raise ConfigError(
+                f"{key}: limits [{j.q_min}, {j.q_max}] deg map to board [{lo:g}, {hi:g}] deg, outside the "
+                f"firmware limits [{j.fw_min:g}, {j.fw_max:g}] (robot.joints[{i}].q_min/q_max/sign/offset)")
+        if not j.q_min <= r.start_q_deg[i] <= j.q_max:
+            raise ConfigError(f"robot.start_q_deg[{i}]: {r.start_q_deg[i]} is outside [{j.q_min}, {j.q_max}]")
+    pairs = [(j.board, j.channel) for j in r.joints]
+    if len(set(pairs)) != len(pairs):
+        raise ConfigError("robot.joints: two joints share a board channel")
+    s = cfg.safety
+    if not 0 < s.qd_max_deg_s <= s.qd_limit_deg_s:
+        raise ConfigError(f"safety.qd_max_deg_s: must be in (0, {s.qd_limit_deg_s}], not {s.qd_max_deg_s}")
+    if s.limit_margin_deg < 0:
+        raise ConfigError("safety.limit_margin_deg: must be >= 0")
+    if s.feedback_timeout_periods < 1:
+        raise ConfigError("safety.feedback_timeout_periods: must be >= 1")
+    c = cfg.clik
+    for name in ("k_bar", "sigma_bar", "ke", "tau_e", "integral_limit_m"):
+        if not getattr(c, name) > 0:
+            raise ConfigError(f"clik.{name}: must be > 0")
+    if c.null_gain < 0:
+        raise ConfigError("clik.null_gain: must be >= 0")
+    lp = cfg.loop
+    if not 5.0 <= lp.period_ms <= 20.0:
+        raise ConfigError(f"loop.period_ms: must be within 5..20 ms, not {lp.period_ms}")
+    if not 1 <= lp.rt_priority <= 99:
+        raise ConfigError(f"loop.rt_priority: must be 1..99, not {lp.rt_priority}")
+    cn = cfg.can
+    if cn.command_mode not in ("auto", "position", "velocity"):
+        raise ConfigError(f"can.command_mode: must be auto, position or velocity, not {cn.command_mode!r}")
+    if cn.lookahead_s <= 0 or cn.reply_timeout_s <= 0 or cn.vel_timeout_ms <= 0:
+        raise ConfigError("can.lookahead_s/reply_timeout_s/vel_timeout_ms: must be > 0")
+    z = cfg.zenoh
+    if z.mode not in ("peer", "client"):
+        raise ConfigError(f"zenoh.mode: must be peer or client, not {z.mode!r}")
+    if z.state_decimation < 1:
+        raise ConfigError("zenoh.state_decimation: must be >= 1")
+    if not z.prefix or z.prefix.startswith("/") or z.prefix.endswith("/"):
+        raise ConfigError(f"zenoh.prefix: not a valid key prefix: {z.prefix!r}")
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------------------------
+# TOML -> dataclasses, strictly
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table")
+        return _build(tp, value, key)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected an array")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{key}: expected {len(args)} elements, got {len(value)}")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(args, value, strict=True)))
+    if origin in (typing.Union, types.UnionType):
+        for a in typing.get_args(tp):
+            try:
+                return _coerce(value, a, key)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{key}: {value!r} has the wrong type")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, not {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, not {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, not {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be finite, not {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, not {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported type {tp!r}")
+
+
+def _build(cls: type, table: dict[str, Any], prefix: str, base: Any = None) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in table:
+        if k not in names:
+            where = f"{prefix}.{k}" if prefix else k
+            raise ConfigError(f"{where}: unknown key (known: {', '.join(sorted(names))})")
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in table:
+            continue
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        tp = hints[f.name]
+        sub_base = getattr(base, f.name) if base is not None else None
+        if dataclasses.is_dataclass(tp) and isinstance(table[f.name], dict):
+            kwargs[f.name] = _build(tp, table[f.name], key, sub_base)
+        elif (f.name == "joints" and cls is RobotConfig and isinstance(table[f.name], list)):
+            kwargs[f.name] = _merge_joints(table[f.name], key, sub_base or _james_joints())
+        else:
+            kwargs[f.name] = _coerce(table[f.name], tp, key)
+    if base is not None:
+        return dataclasses.replace(base, **kwargs)
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # a required field is missing
+        raise ConfigError(f"{prefix}: {exc}") from None
+
+
+def _merge_joints(items: list[Any], key: str, base: tuple[JointConfig, ...]) -> tuple[JointConfig, ...]:
+    """``[[robot.joints]]`` entries override the James defaults joint by joint (same order)."""
+    if len(items) != len(base):
+        raise ConfigError(f"{key}: expected {len(base)} joint tables, got {len(items)}")
+    out = []
+    for i, (item, b) in enumerate(zip(items, base, strict=True)):
+        if not isinstance(item, dict):
+            raise ConfigError(f"{key}[{i}]: expected a table")
+        out.append(_build(JointConfig, item, f"{key}[{i}]", b))
+    return tuple(out)
+
+
+def from_dict(table: dict[str, Any], base: Config | None = None) -> Config:
+    """Build a validated Config from a nested dict (as read from TOML), on top of ``base`` (defaults)."""
+    cfg = _build(Config, table, "", base or Config())
+    return validate(cfg)
+
+
+def load(path: str | Path | None = None, base: Config | None = None) -> Config:
+    """Load and validate a TOML configuration file; ``None`` gives the validated defaults."""
+    if path is None:
+        return validate(base or Config())
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read configuration {p}: {exc.strerror}") from None
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return from_dict(table, base)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """The configuration as plain data (for recordings and ``--print-config``)."""
+    return dataclasses.asdict(cfg)
