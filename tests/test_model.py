@@ -1,0 +1,189 @@
+"""James's arm URDF against the closed-form FK (armFeedfwdModel), through the config's model↔board mapping."""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from jamesd.config import ConfigError, RobotConfig, from_dict
+from jamesd.model import HAND_FRAME, MIMIC_JOINTS, URDF_PATH, pinocchio_model
+from jamesd.model.build import james_arm_urdf, main
+from jamesd.model.closed_form import L1, L2, L3, hand_position_board
+
+ROBOT = RobotConfig()
+TABLE_I_DEG = {"q0": (-10.0, 150.0), "q1": (-140.0, 100.0), "q2": (-115.0, 30.0), "q3": (0.0, 100.0)}
+
+
+def _board_deg(robot: RobotConfig, q_deg: np.ndarray) -> np.ndarray:
+    """Model angles (deg, rows of 4) -> board angles (deg) with the configuration's sign/offset."""
+    return np.stack([j.board_deg(q_deg[..., i]) for i, j in enumerate(robot.joints)], axis=-1)
+
+
+def _pin_hand(model: pin.Model, q_deg: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    """Hand positions (m) from Pinocchio for model angles (deg, rows of 4, daemon order q0..q3)."""
+    data = model.createData()
+    fid = model.getFrameId(HAND_FRAME)
+    idx = [model.idx_qs[model.getJointId(n)] for n in names]
+    out = np.empty((len(q_deg), 3))
+    qp = np.zeros(model.nq)
+    for k, row in enumerate(q_deg):
+        qp[idx] = np.radians(row)
+        pin.framesForwardKinematics(model, data, qp)
+        out[k] = data.oMf[fid].translation
+    return out
+
+
+def _random_q_deg(robot: RobotConfig, n: int, seed: int, widen: float = 0.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    lo = np.array(robot.q_min) - widen
+    hi = np.array(robot.q_max) + widen
+    return rng.uniform(lo, hi, size=(n, 4))
+
+
+def _rotation_form(board_deg: np.ndarray) -> np.ndarray:
+    """The closed form written as a product of base-axis rotations (docs/model.md), an independent check."""
+
+    def rx(a: float) -> np.ndarray:
+        c, s = math.cos(a), math.sin(a)
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+    def ry(a: float) -> np.ndarray:
+        c, s = math.cos(a), math.sin(a)
+        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+    def rz(a: float) -> np.ndarray:
+        c, s = math.cos(a), math.sin(a)
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+    t2, t1, t3, t4 = np.radians(board_deg)
+    upper = np.array([0.0, 0.0, -L2]) + rz(-t3) @ rx(t4) @ np.array([0.0, 0.0, -L3])
+    return rx(-t1) @ (ry(math.pi / 4 + t2 / 2) @ np.array([L1, 0.0, 0.0]) + ry(t2) @ upper)
+
+
+def test_model_equals_closed_form_over_1000_random_configurations() -> None:
+    model = pinocchio_model()
+    names = tuple(j.name for j in ROBOT.joints)
+    q_deg = _random_q_deg(ROBOT, 1000, seed=2)
+    got = _pin_hand(model, q_deg, names)
+    want = hand_position_board(_board_deg(ROBOT, q_deg))
+    assert np.max(np.abs(got - want)) < 1e-9
+
+
+def test_model_equals_closed_form_outside_the_limits_too() -> None:
+    # The geometry does not depend on the limits: 60 deg beyond each side still agrees.
+    model = pinocchio_model()
+    names = tuple(j.name for j in ROBOT.joints)
+    q_deg = _random_q_deg(ROBOT, 200, seed=3, widen=60.0)
+    got = _pin_hand(model, q_deg, names)
+    assert np.max(np.abs(got - hand_position_board(_board_deg(ROBOT, q_deg)))) < 1e-9
+
+
+def test_hand_hangs_at_the_documented_point_at_board_zero() -> None:
+    model = pinocchio_model()
+    q_deg = np.array([[j.model_deg(0.0) for j in ROBOT.joints]])
+    got = _pin_hand(model, q_deg, tuple(j.name for j in ROBOT.joints))[0]
+    s = math.sqrt(0.5)
+    np.testing.assert_allclose(got, [L1 * s, 0.0, -(L1 * s + L2 + L3)], atol=1e-12)
+    np.testing.assert_allclose(got, [0.035355, 0.0, -0.415355], atol=1e-6)
+
+
+def test_closed_form_equals_its_rotation_product_form() -> None:
+    rng = np.random.default_rng(4)
+    for b in rng.uniform(-180.0, 180.0, size=(200, 4)):
+        np.testing.assert_allclose(hand_position_board(b), _rotation_form(b), atol=1e-15)
+
+
+def test_closed_form_is_batched() -> None:
+    b = np.random.default_rng(5).uniform(-90, 90, size=(7, 4))
+    batched = hand_position_board(b)
+    assert batched.shape == (7, 3)
+    np.testing.assert_allclose(batched[3], hand_position_board(b[3]), atol=0)
+
+
+def test_urdf_limits_are_table_i() -> None:
+    root = ET.parse(URDF_PATH).getroot()
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    for name, (lo, hi) in TABLE_I_DEG.items():
+        lim = joints[name].find("limit")
+        assert lim is not None
+        assert math.degrees(float(lim.get("lower"))) == pytest.approx(lo, abs=1e-12)
+        assert math.degrees(float(lim.get("upper"))) == pytest.approx(hi, abs=1e-12)
+        assert joints[name].find("mimic") is None
+    for j, name in zip(ROBOT.joints, ("q0", "q1", "q2", "q3"), strict=True):
+        assert (j.name, j.q_min, j.q_max) == (name, *TABLE_I_DEG[name])
+    # Pinocchio sees the same limits, in its own joint order.
+    model = pinocchio_model()
+    for name, (lo, hi) in TABLE_I_DEG.items():
+        iq = model.idx_qs[model.getJointId(name)]
+        assert math.degrees(model.lowerPositionLimit[iq]) == pytest.approx(lo, abs=1e-12)
+        assert math.degrees(model.upperPositionLimit[iq]) == pytest.approx(hi, abs=1e-12)
+
+
+def test_shoulder_halves_are_mimic_joints_of_q0() -> None:
+    root = ET.parse(URDF_PATH).getroot()
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    multipliers = []
+    for name in MIMIC_JOINTS:
+        mimic = joints[name].find("mimic")
+        assert mimic is not None and mimic.get("joint") == "q0"
+        multipliers.append(float(mimic.get("multiplier")))
+    assert multipliers == [-0.5, 0.5]
+    model = pinocchio_model()
+    assert (model.nq, model.nv) == (4, 4)
+    for name in MIMIC_JOINTS:
+        assert model.joints[model.getJointId(name)].shortname() == "JointModelMimic"
+    assert model.existFrame(HAND_FRAME)
+
+
+def test_mujoco_reads_the_mimic_tags_as_joint_equalities() -> None:
+    mujoco = pytest.importorskip("mujoco")
+    m = mujoco.MjModel.from_xml_path(str(URDF_PATH))
+    assert m.njnt == 6 and m.neq == 2
+    for k, (name, mult) in enumerate(zip(MIMIC_JOINTS, (-0.5, 0.5), strict=True)):
+        assert m.eq_type[k] == mujoco.mjtEq.mjEQ_JOINT
+        assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, m.eq_obj1id[k]) == name
+        assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, m.eq_obj2id[k]) == "q0"
+        np.testing.assert_allclose(m.eq_data[k, :5], [0.0, mult, 0.0, 0.0, 0.0])
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, HAND_FRAME) >= 0  # fusestatic="false" keeps it
+
+
+def test_packaged_urdf_is_the_generator_output_for_the_defaults() -> None:
+    assert URDF_PATH.read_text(encoding="utf-8") == james_arm_urdf(RobotConfig())
+
+
+def test_generator_follows_a_recalibrated_sign_and_offset(tmp_path) -> None:
+    # Another calibration (sign/offset) gives another URDF that again matches the closed form via its mapping.
+    cfg = from_dict({"robot": {"joints": [{"sign": 1, "offset": -170.0}, {}, {"offset": 30.0},
+                                          {"sign": -1, "offset": 0.0}]}})
+    out = tmp_path / "recal.urdf"
+    assert main(["--output", str(out)]) == 0
+    assert out.read_text(encoding="utf-8") == james_arm_urdf(RobotConfig())
+    out.write_text(james_arm_urdf(cfg.robot), encoding="utf-8")
+    model = pinocchio_model(out)
+    q_deg = _random_q_deg(cfg.robot, 200, seed=6)
+    got = _pin_hand(model, q_deg, tuple(j.name for j in cfg.robot.joints))
+    assert np.max(np.abs(got - hand_position_board(_board_deg(cfg.robot, q_deg)))) < 1e-9
+    # ...and the packaged URDF does not: the mapping is really inside the model.
+    stale = _pin_hand(pinocchio_model(), q_deg, tuple(j.name for j in cfg.robot.joints))
+    assert np.max(np.abs(stale - hand_position_board(_board_deg(cfg.robot, q_deg)))) > 1e-2
+
+
+def test_default_mapping_puts_table_i_inside_the_firmware_limits() -> None:
+    for j in ROBOT.joints:
+        lo, hi = sorted((j.board_deg(j.q_min), j.board_deg(j.q_max)))
+        assert j.fw_min <= lo and hi <= j.fw_max, j.name
+    with pytest.raises(ConfigError, match="firmware limits"):
+        from_dict({"robot": {"joints": [{"offset": 0.0}, {}, {}, {}]}})
+
+
+def test_pinocchio_model_errors_are_clear(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError):
+        pinocchio_model(tmp_path / "missing.urdf")
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<notarobot/>", encoding="utf-8")
+    with pytest.raises(ValueError, match="not a usable URDF"):
+        pinocchio_model(bad)
