@@ -1,0 +1,157 @@
+"""A small Python API for processes that talk to jamesd over Zenoh (a vision process, a monitor, a test).
+
+Example::
+
+    from jamesd.client import ArmClient
+
+    with ArmClient() as arm:                 # connects to tcp/127.0.0.1:7447 (the daemon's default)
+        arm.wait_connected()
+        arm.send_target((0.25, 0.10, -0.20)) # metres, the model's base frame
+        st = arm.wait_state(lambda s: s["err"] is not None and s["err"] < 0.01, timeout=10)
+
+Targets are validated with the daemon's own rules (:func:`jamesd.messages.encode_target`) before they leave, so a
+bad target is a ``MessageError`` here rather than a silent rejection there.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import zenoh
+
+from jamesd.messages import MessageError, decode_state, encode_command, encode_target
+
+DEFAULT_CONNECT: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+
+
+def client_config(connect: Sequence[str] = DEFAULT_CONNECT, listen: Sequence[str] = (), mode: str = "peer",
+                  config_file: str | None = None, multicast_scouting: bool = False) -> zenoh.Config:
+    """A zenoh.Config for a client process: connect to the daemon's endpoint, no multicast scouting."""
+    if config_file:
+        cfg = zenoh.Config.from_file(config_file)
+    else:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(mode))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return cfg
+
+
+class ArmClient:
+    """Publish targets and commands to jamesd and read its state stream.
+
+    Args:
+        connect: Zenoh endpoints to connect to (the daemon's listen endpoint, or a router).
+        prefix: the daemon's key prefix (``james/arm``).
+        listen: endpoints this client listens on (rarely needed).
+        mode: ``peer`` or ``client``.
+        config_file: a Zenoh JSON5 file used as the base configuration.
+        state_queue: how many state messages :meth:`states` buffers (older ones are dropped).
+    """
+
+    def __init__(self, connect: Sequence[str] = DEFAULT_CONNECT, prefix: str = "james/arm", *,
+                 listen: Sequence[str] = (), mode: str = "peer", config_file: str | None = None,
+                 state_queue: int = 4096) -> None:
+        self.prefix = prefix
+        self.session = zenoh.open(client_config(connect, listen, mode, config_file))
+        self._target_pub = self.session.declare_publisher(f"{prefix}/target")
+        self._cmd_pub = self.session.declare_publisher(f"{prefix}/command")
+        self._state_sub = self.session.declare_subscriber(f"{prefix}/state", zenoh.handlers.RingChannel(state_queue))
+        self._seq = 0
+        self.bad_states = 0
+
+    # -- sending ------------------------------------------------------------------------------------------------
+    def wait_connected(self, timeout: float = 5.0) -> bool:
+        """Wait until the daemon's target subscriber is matched (so the next target is not lost); True if so."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self._target_pub.matching_status.matching:
+                return True
+            time.sleep(0.005)
+        return False
+
+    def send_target(self, p: Sequence[float], stamp: float | None = None, seq: int | None = None) -> int:
+        """Publish a target ``p`` (m, base frame). ``seq`` defaults to an increasing counter; returns it."""
+        if seq is None:
+            self._seq += 1
+            seq = self._seq
+        self._target_pub.put(encode_target(p, time.time() if stamp is None else stamp, seq))
+        return seq
+
+    def send_raw_target(self, payload: bytes) -> None:
+        """Publish arbitrary bytes on the target key (for tests of the daemon's validation)."""
+        self._target_pub.put(payload)
+
+    def command(self, cmd: str) -> None:
+        """Send an operator command: ``hold``, ``resume`` or ``stop``."""
+        self._cmd_pub.put(encode_command(cmd))
+
+    def hold(self) -> None:
+        """Ask the daemon to hold the current position (targets are ignored until resume)."""
+        self.command("hold")
+
+    def resume(self) -> None:
+        """Ask the daemon to follow targets again after a hold."""
+        self.command("resume")
+
+    def stop(self) -> None:
+        """Ask the daemon to stop the arm and shut down cleanly."""
+        self.command("stop")
+
+    # -- receiving ----------------------------------------------------------------------------------------------
+    def poll_state(self) -> dict[str, Any] | None:
+        """The oldest buffered state message, or None when none is waiting (malformed ones are counted)."""
+        while True:
+            sample = self._state_sub.try_recv()
+            if sample is None:
+                return None
+            try:
+                return decode_state(sample.payload.to_bytes())
+            except MessageError:
+                self.bad_states += 1
+
+    def states(self, timeout: float) -> Iterator[dict[str, Any]]:
+        """Yield state messages as they arrive, for at most ``timeout`` seconds."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            st = self.poll_state()
+            if st is None:
+                time.sleep(0.002)
+                continue
+            yield st
+
+    def latest_state(self, timeout: float = 1.0) -> dict[str, Any] | None:
+        """Drain the buffer and return the newest state (waiting up to ``timeout`` s for one)."""
+        end = time.monotonic() + timeout
+        last = None
+        while True:
+            st = self.poll_state()
+            if st is not None:
+                last = st
+                continue
+            if last is not None or time.monotonic() >= end:
+                return last
+            time.sleep(0.002)
+
+    def wait_state(self, predicate: Callable[[dict[str, Any]], bool], timeout: float) -> dict[str, Any] | None:
+        """The first state message satisfying ``predicate`` within ``timeout`` s, else None."""
+        for st in self.states(timeout):
+            if predicate(st):
+                return st
+        return None
+
+    def close(self) -> None:
+        """Close the Zenoh session."""
+        self.session.close()
+
+    def __enter__(self) -> ArmClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

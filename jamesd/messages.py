@@ -1,0 +1,227 @@
+"""The msgpack schemas of jamesd's Zenoh contract (docs/zenoh.md): target, state, command.
+
+Shared by the daemon, :mod:`jamesd.client`, ``jamesd-target`` and the analysis tools, so that every side encodes
+and validates the same way.
+
+* ``PREFIX/target``  — ``{"p": [x, y, z]}`` metres in the model's base frame, optional ``"stamp"`` (float s) and
+  ``"seq"`` (int). Decoding is strict: anything else is a :class:`MessageError` with a short ``reason`` code
+  that the daemon counts.
+* ``PREFIX/state``   — one map per published tick, fields in :data:`STATE_FIELDS` (degrees at this edge).
+* ``PREFIX/command`` — ``{"cmd": "hold" | "resume" | "stop"}``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+MAX_TARGET_NORM_M = 5.0
+"""Targets farther than this from the base origin (m) are rejected as nonsense."""
+
+MAX_PAYLOAD_BYTES = 1024
+"""Target/command payloads longer than this are rejected before unpacking."""
+
+TARGET_KEYS = frozenset(("p", "stamp", "seq"))
+COMMANDS: tuple[str, ...] = ("hold", "resume", "stop")
+
+# Rejection reasons (counted per reason by the daemon).
+R_TOO_LARGE = "too_large"
+R_NOT_MSGPACK = "not_msgpack"
+R_NOT_MAP = "not_map"
+R_UNKNOWN_KEY = "unknown_key"
+R_MISSING = "missing_key"
+R_BAD_TYPE = "bad_type"
+R_BAD_LENGTH = "bad_length"
+R_NON_FINITE = "non_finite"
+R_OUT_OF_RANGE = "out_of_range"
+R_UNKNOWN_CMD = "unknown_command"
+REASONS: tuple[str, ...] = (R_TOO_LARGE, R_NOT_MSGPACK, R_NOT_MAP, R_UNKNOWN_KEY, R_MISSING, R_BAD_TYPE,
+                            R_BAD_LENGTH, R_NON_FINITE, R_OUT_OF_RANGE, R_UNKNOWN_CMD)
+
+
+class MessageError(ValueError):
+    """A payload does not match its schema; ``reason`` is one of :data:`REASONS`."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True, slots=True)
+class Target:
+    """A validated target: position ``p`` (m, base frame), optional ``stamp`` (s) and ``seq``."""
+
+    p: tuple[float, float, float]
+    stamp: float | None = None
+    seq: int | None = None
+
+
+def _unpack_map(payload: bytes | bytearray | memoryview) -> dict[Any, Any]:
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(R_TOO_LARGE, f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True,
+                              max_str_len=256, max_bin_len=256, max_array_len=64, max_map_len=16, max_ext_len=0)
+    except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ValueError, UnicodeDecodeError)
+        raise MessageError(R_NOT_MSGPACK, f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(obj, dict):
+        raise MessageError(R_NOT_MAP, f"expected a map, got {type(obj).__name__}")
+    return obj
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def decode_target(payload: bytes | bytearray | memoryview) -> Target:
+    """Validate and decode a target payload; raise :class:`MessageError` (with a reason) on anything else."""
+    obj = _unpack_map(payload)
+    for k in obj:
+        if k not in TARGET_KEYS:
+            raise MessageError(R_UNKNOWN_KEY, f"unknown key {k!r} (allowed: p, stamp, seq)")
+    if "p" not in obj:
+        raise MessageError(R_MISSING, "missing 'p'")
+    p = obj["p"]
+    if not isinstance(p, list):
+        raise MessageError(R_BAD_TYPE, f"'p' must be an array of 3 numbers, not {type(p).__name__}")
+    if len(p) != 3:
+        raise MessageError(R_BAD_LENGTH, f"'p' must have 3 elements, not {len(p)}")
+    if not all(_is_number(v) for v in p):
+        raise MessageError(R_BAD_TYPE, "'p' elements must be numbers")
+    x, y, z = float(p[0]), float(p[1]), float(p[2])
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise MessageError(R_NON_FINITE, "'p' has NaN or inf")
+    if x * x + y * y + z * z > MAX_TARGET_NORM_M * MAX_TARGET_NORM_M:
+        raise MessageError(R_OUT_OF_RANGE, f"|p| > {MAX_TARGET_NORM_M} m")
+    stamp = obj.get("stamp")
+    if stamp is not None:
+        if not _is_number(stamp):
+            raise MessageError(R_BAD_TYPE, "'stamp' must be a number (s)")
+        stamp = float(stamp)
+        if not math.isfinite(stamp):
+            raise MessageError(R_NON_FINITE, "'stamp' is NaN or inf")
+    seq = obj.get("seq")
+    if seq is not None and (not isinstance(seq, int) or isinstance(seq, bool)):
+        raise MessageError(R_BAD_TYPE, "'seq' must be an integer")
+    return Target((x, y, z), stamp, seq)
+
+
+def encode_target(p: Sequence[float], stamp: float | None = None, seq: int | None = None) -> bytes:
+    """Encode a target (m); validates with the daemon's own rules so a client never sends what is rejected."""
+    if len(p) != 3:
+        raise MessageError(R_BAD_LENGTH, f"p must have 3 elements, not {len(p)}")
+    msg: dict[str, Any] = {"p": [float(v) for v in p]}
+    if stamp is not None:
+        msg["stamp"] = float(stamp)
+    if seq is not None:
+        msg["seq"] = int(seq)
+    data = msgpack.packb(msg, use_bin_type=True)
+    decode_target(data)
+    return data
+
+
+def decode_command(payload: bytes | bytearray | memoryview) -> str:
+    """Validate and decode an operator command; returns one of :data:`COMMANDS`."""
+    obj = _unpack_map(payload)
+    for k in obj:
+        if k != "cmd":
+            raise MessageError(R_UNKNOWN_KEY, f"unknown key {k!r} (allowed: cmd)")
+    if "cmd" not in obj:
+        raise MessageError(R_MISSING, "missing 'cmd'")
+    cmd = obj["cmd"]
+    if not isinstance(cmd, str):
+        raise MessageError(R_BAD_TYPE, "'cmd' must be a string")
+    if cmd not in COMMANDS:
+        raise MessageError(R_UNKNOWN_CMD, f"unknown command {cmd!r} (known: {', '.join(COMMANDS)})")
+    return cmd
+
+
+def encode_command(cmd: str) -> bytes:
+    """Encode an operator command (``hold``, ``resume`` or ``stop``)."""
+    if cmd not in COMMANDS:
+        raise MessageError(R_UNKNOWN_CMD, f"unknown command {cmd!r} (known: {', '.join(COMMANDS)})")
+    return msgpack.packb({"cmd": cmd}, use_bin_type=True)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# State
+
+STATE_FIELDS: dict[str, str] = {
+    "t": "float: seconds since the loop started",
+    "tick": "int: loop tick index (deadline count, skipped periods included)",
+    "mode": "str: lifecycle state (unconfigured, inactive, active, holding, fault, finalized)",
+    "q": "[4] float: measured joint angles, model convention, deg",
+    "qd": "[4] float: measured joint velocities, deg/s",
+    "qd_cmd": "[4] float: commanded joint velocities after safety, deg/s",
+    "x": "[3] float: hand position from the measured q, m (base frame)",
+    "x_ref": "[3] float: planner reference position x*, m",
+    "xd_ref": "[3] float: planner reference velocity x*dot, m/s",
+    "target": "[3] float or nil: newest accepted target, m",
+    "err": "float: |target - x| (m), nil without a target",
+    "late_us": "float: this tick's wake-up lateness, µs",
+    "overruns": "int: ticks that ran past their next deadline since start",
+    "skipped": "int: periods skipped since start",
+    "rejected": "int: target payloads rejected since start",
+    "targets": "int: target payloads accepted since start",
+    "target_seq": "int or nil: 'seq' of the newest accepted target",
+    "saturated": "bool: the safety layer scaled or clamped the command this tick",
+    "faults": "[str]: active faults (empty when healthy)",
+}
+"""Every field of a state message, with its type and unit."""
+
+_STATE_LISTS = {"q": 4, "qd": 4, "qd_cmd": 4, "x": 3, "x_ref": 3, "xd_ref": 3}
+_STATE_INTS = ("tick", "overruns", "skipped", "rejected", "targets")
+
+
+class StateEncoder:
+    """Builds state messages with one reused dict and msgpack Packer (the daemon's per-tick publisher side).
+
+    Fill the fields by assigning into ``msg`` (lists are preallocated and should be updated in place with
+    slice assignment), then :meth:`pack`.
+    """
+
+    def __init__(self) -> None:
+        self.msg: dict[str, Any] = {
+            "t": 0.0, "tick": 0, "mode": "unconfigured",
+            "q": [0.0] * 4, "qd": [0.0] * 4, "qd_cmd": [0.0] * 4,
+            "x": [0.0] * 3, "x_ref": [0.0] * 3, "xd_ref": [0.0] * 3,
+            "target": None, "err": None, "late_us": 0.0, "overruns": 0, "skipped": 0, "rejected": 0,
+            "targets": 0, "target_seq": None, "saturated": False, "faults": [],
+        }
+        self._packer = msgpack.Packer(use_bin_type=True, autoreset=True)
+
+    def pack(self) -> bytes:
+        """The current message as msgpack bytes."""
+        return self._packer.pack(self.msg)
+
+
+def decode_state(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Decode and validate a state message (for clients and tools); raise :class:`MessageError` if malformed."""
+    try:
+        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+    except Exception as exc:
+        raise MessageError(R_NOT_MSGPACK, f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(obj, dict):
+        raise MessageError(R_NOT_MAP, "state must be a map")
+    for k in STATE_FIELDS:
+        if k not in obj:
+            raise MessageError(R_MISSING, f"state lacks {k!r}")
+    for k, n in _STATE_LISTS.items():
+        v = obj[k]
+        if not isinstance(v, list) or len(v) != n or not all(_is_number(e) for e in v):
+            raise MessageError(R_BAD_TYPE, f"state {k!r} must be {n} numbers")
+    for k in _STATE_INTS:
+        if not isinstance(obj[k], int) or isinstance(obj[k], bool):
+            raise MessageError(R_BAD_TYPE, f"state {k!r} must be an integer")
+    if obj["target"] is not None and (not isinstance(obj["target"], list) or len(obj["target"]) != 3):
+        raise MessageError(R_BAD_TYPE, "state 'target' must be 3 numbers or nil")
+    if not isinstance(obj["mode"], str):
+        raise MessageError(R_BAD_TYPE, "state 'mode' must be a string")
+    if not isinstance(obj["faults"], list) or not all(isinstance(f, str) for f in obj["faults"]):
+        raise MessageError(R_BAD_TYPE, "state 'faults' must be a list of strings")
+    return obj
