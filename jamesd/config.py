@@ -156,6 +156,8 @@ class CLIKConfig:
         tau_e: time constant τ_e of the regulator's zero (s); proportional gain is ke*tau_e (1/s).
         integral_limit_m: bound on each component of ∫e dt (m·s), anti-windup.
         null_gain: gain of the null-space joint-limit-avoidance velocity (1/s).
+        null_projector: ``exact`` (project qdot_a onto ker J) or ``damped`` (the paper's literal I − J_DLS J,
+            which leaks qdot_a into the hand motion while k² > 0); see docs/clik.md.
     """
 
     k_bar: float = 0.10
@@ -164,6 +166,7 @@ class CLIKConfig:
     tau_e: float = 30.0
     integral_limit_m: float = 0.02
     null_gain: float = 0.5
+    null_projector: str = "exact"
 
 
 @dataclass(frozen=True)
@@ -323,6 +326,8 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"clik.{name}: must be > 0")
     if c.null_gain < 0:
         raise ConfigError("clik.null_gain: must be >= 0")
+    if c.null_projector not in ("exact", "damped"):
+        raise ConfigError(f"clik.null_projector: must be exact or damped, not {c.null_projector!r}")
     lp = cfg.loop
     if not 5.0 <= lp.period_ms <= 20.0:
         raise ConfigError(f"loop.period_ms: must be within 5..20 ms, not {lp.period_ms}")

@@ -1,0 +1,190 @@
+"""The last layer before the wire: joint-velocity saturation, joint-limit clamp, non-finite input policy.
+
+Pure core: :func:`limit_command` maps (q [rad], commanded qdot [rad/s], dt [s], limits [rad], qd_max [rad/s],
+margin [rad]) to a safe command. :class:`SafetyLayer` holds the limits from the configuration, a preallocated
+:class:`SafetyResult` and counters for telemetry. All in SI, model joint convention.
+
+Per joint i the allowed velocity interval [lo_i, hi_i] always contains 0:
+
+* toward a limit at distance d ≥ 0 the allowed speed is min(qd_max, qd_max·d/margin, d/dt): it decelerates
+  linearly inside the margin (the distance then decays exponentially, rate qd_max/margin) and a single step
+  never crosses the limit;
+* a joint at or outside a limit may not move further out (allowed 0) but may move back inward at up to qd_max;
+* inward motion is never limited beyond qd_max.
+
+The command is first clamped per joint to [lo_i, hi_i] (a limit is a per-joint constraint: only that joint
+stops, the others keep moving), then the whole vector is scaled uniformly so that max_i |qdot_i| ≤ qd_max
+(scaling keeps the direction of the joint velocity and so, to first order, the Cartesian direction J·qdot of the
+hand; per-joint clipping would bend the hand path). Since every interval contains 0, scaling keeps the limits.
+
+Non-finite q, command or dt (or dt ≤ 0) gives a zero command and a fault name, never an exception.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from jamesd.config import SafetyConfig
+
+FAULT_Q = "nonfinite_q"  # a joint angle is NaN/inf
+FAULT_COMMAND = "nonfinite_command"  # a commanded joint velocity is NaN/inf
+FAULT_DT = "bad_dt"  # the period is NaN/inf or not > 0
+
+# The one-step bound d/dt is shrunk by this relative amount so that q + qdot·dt, rounded, stays inside.
+_STEP_SHRINK = 1.0 - 1e-12
+
+
+@dataclass
+class SafetyResult:
+    """The safe command of one tick (reused from tick to tick by :class:`SafetyLayer`).
+
+    Attributes:
+        qdot: safe joint velocities [4] (rad/s).
+        saturated: the command was changed (uniformly scaled, limit-clamped or zeroed by a fault).
+        scale: the uniform speed-scaling factor applied after the limit clamp (1.0 = none; 0.0 on a fault).
+        limited: bit mask, bit i set when joint i was clamped by its joint limit (or margin).
+        fault: ``None``, or the name of the fault that zeroed the command (FAULT_Q, FAULT_COMMAND, FAULT_DT).
+    """
+
+    qdot: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    saturated: bool = False
+    scale: float = 1.0
+    limited: int = 0
+    fault: str | None = None
+
+    def limited_joints(self) -> tuple[int, ...]:
+        """The indices of the joints clamped by a limit."""
+        return tuple(i for i in range(4) if self.limited >> i & 1)
+
+
+def _fault(out: SafetyResult, name: str) -> SafetyResult:
+    out.qdot[:] = 0.0
+    out.saturated = True
+    out.scale = 0.0
+    out.limited = 0
+    out.fault = name
+    return out
+
+
+def limit_command(q: Sequence[float], qdot_cmd: Sequence[float], dt: float, q_min: Sequence[float],
+                  q_max: Sequence[float], qd_max: float, margin: float,
+                  out: SafetyResult | None = None) -> SafetyResult:
+    """The safe joint-velocity command for the next ``dt`` seconds (pure; writes into ``out`` if given).
+
+    Args:
+        q: measured joint angles [4] (rad).
+        qdot_cmd: commanded joint velocities [4] (rad/s).
+        dt: how long the command is held (s): the loop period, or the position look-ahead if that is longer.
+        q_min, q_max: joint limits [4] (rad).
+        qd_max: joint-speed saturation (rad/s), > 0.
+        margin: deceleration margin inside each limit (rad), ≥ 0.
+        out: result object to fill (avoids allocation); a new one when ``None``.
+
+    Returns:
+        ``out``: every |qdot_i| ≤ qd_max, q_i + qdot_i·dt within [q_min,i, q_max,i] for joints inside their
+        range (to rounding), and for joints outside their range qdot_i only points back inward.
+    """
+    if out is None:
+        out = SafetyResult()
+    ql = q.tolist() if isinstance(q, np.ndarray) else list(q)
+    cl = qdot_cmd.tolist() if isinstance(qdot_cmd, np.ndarray) else list(qdot_cmd)
+    lol = q_min.tolist() if isinstance(q_min, np.ndarray) else list(q_min)
+    hil = q_max.tolist() if isinstance(q_max, np.ndarray) else list(q_max)
+    if len(ql) != 4 or len(cl) != 4:
+        return _fault(out, FAULT_Q if len(ql) != 4 else FAULT_COMMAND)
+    for v in ql:
+        if not math.isfinite(v):
+            return _fault(out, FAULT_Q)
+    for v in cl:
+        if not math.isfinite(v):
+            return _fault(out, FAULT_COMMAND)
+    if not 0.0 < dt < math.inf:
+        return _fault(out, FAULT_DT)
+    ramp = qd_max / margin if margin > 0.0 else math.inf  # outward speed allowed per rad of distance (1/s)
+    step = _STEP_SHRINK / dt
+    limited = 0
+    peak = 0.0
+    res = out.qdot
+    for i in range(4):
+        qi = ql[i]
+        c = cl[i]
+        if c > 0.0:
+            d = hil[i] - qi  # distance to the upper limit (rad), < 0 when beyond it
+            allowed = 0.0 if d <= 0.0 else min(qd_max, ramp * d, step * d)
+            if c > allowed:
+                c = allowed
+                limited |= 1 << i
+        elif c < 0.0:
+            d = qi - lol[i]
+            allowed = 0.0 if d <= 0.0 else min(qd_max, ramp * d, step * d)
+            if -c > allowed:
+                c = -allowed
+                limited |= 1 << i
+        res[i] = c
+        a = abs(c)
+        if a > peak:
+            peak = a
+    scale = qd_max / peak if peak > qd_max else 1.0
+    if scale < 1.0:
+        res *= scale
+    out.saturated = scale < 1.0 or limited != 0
+    out.scale = scale
+    out.limited = limited
+    out.fault = None
+    return out
+
+
+class SafetyLayer:
+    """:func:`limit_command` with the configured limits, one preallocated result and telemetry counters.
+
+    Attributes:
+        q_min, q_max: joint limits (rad), model convention.
+        qd_max: joint-speed saturation (rad/s) = min(qd_max_deg_s, qd_limit_deg_s) converted once.
+        margin: deceleration margin (rad).
+        n_calls, n_saturated, n_limited, n_faults: counts since construction.
+        last_fault: the most recent fault name (sticky until ``clear_fault``).
+    """
+
+    def __init__(self, cfg: SafetyConfig, q_min: Sequence[float], q_max: Sequence[float]) -> None:
+        """Build from the safety configuration and the joint limits (rad, 4 each, q_min < q_max)."""
+        lo = np.asarray(q_min, dtype=float)
+        hi = np.asarray(q_max, dtype=float)
+        if lo.shape != (4,) or hi.shape != (4,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError("joint limits must be 4 finite angles each (rad)")
+        if not np.all(lo < hi):
+            raise ValueError("joint limits: q_min must be below q_max for every joint")
+        if not 0.0 < cfg.qd_max_deg_s <= cfg.qd_limit_deg_s:
+            raise ValueError(f"safety.qd_max_deg_s must be in (0, {cfg.qd_limit_deg_s}], not {cfg.qd_max_deg_s}")
+        if not cfg.limit_margin_deg >= 0.0:
+            raise ValueError("safety.limit_margin_deg must be >= 0")
+        self.q_min = lo.tolist()
+        self.q_max = hi.tolist()
+        self.qd_max = math.radians(min(cfg.qd_max_deg_s, cfg.qd_limit_deg_s))
+        self.margin = math.radians(cfg.limit_margin_deg)
+        self.result = SafetyResult()
+        self.n_calls = 0
+        self.n_saturated = 0
+        self.n_limited = 0
+        self.n_faults = 0
+        self.last_fault: str | None = None
+
+    def apply(self, q: np.ndarray, qdot_cmd: np.ndarray, dt: float) -> SafetyResult:
+        """The safe command for this tick (the returned result is reused by the next call)."""
+        r = limit_command(q, qdot_cmd, dt, self.q_min, self.q_max, self.qd_max, self.margin, self.result)
+        self.n_calls += 1
+        if r.fault is not None:
+            self.n_faults += 1
+            self.last_fault = r.fault
+        elif r.saturated:
+            self.n_saturated += 1
+            if r.limited:
+                self.n_limited += 1
+        return r
+
+    def clear_fault(self) -> None:
+        """Forget the sticky ``last_fault`` (counters are kept)."""
+        self.last_fault = None
