@@ -1,0 +1,1038 @@
+"""The DSP56F807 motor-board firmware, emulated per board: CAN commands, 1 kHz PID, trajectories, broadcasts.
+
+One :class:`BoardFirmware` is one 2-axis board (James: boards 11 and 12). It is pure: no clock and no bus. The
+composed emulator (:mod:`jamesd.emulator.emulator`) feeds it frames with :meth:`BoardFirmware.receive` and runs
+:meth:`BoardFirmware.tick_1ms` once per simulated millisecond; frames the board transmits come back as
+``(arbitration_id, data)`` tuples. :meth:`BoardFirmware.handle_frame` executes one frame at once (unit tests).
+
+The semantics follow the boards' own firmware, not jamesd's codec (facts §2-§4, S2 controller2Dc for G1, S6
+MC4 for G2):
+
+* cycle order: read CAN -> read encoders -> speed/accel -> in-position -> desired + PID -> saturate -> PWM ->
+  broadcasts;
+* frames are parsed as the firmware does: ``switch (data[0] & 0x7F)``, axis = bit 7, exact length checks in the
+  setters (a wrong length only records ERROR_FMT), getters reply whatever the length, an unknown code ends the
+  CAN handling of this cycle (the queued rest waits for the next millisecond);
+* PID in the firmware's integer arithmetic (P = (e*kp)>>kr with the sign-symmetric shift, D on the error
+  difference, I accumulated with anti-windup against TLIM and clamped to ±ILIM, output + ko saturated to ±TLIM)
+  and its power-up defaults (kp 10, kd 40, ki 0, kr 3, ILIM 0x7FFF and TLIM 0: no output until TLIM is set);
+* POSITION_MOVE: minimum-jerk from the current desired position, T[ms] = 100*|Δticks|/speed, the current
+  trajectory velocity carried over; VELOCITY_MOVE: ramp by the acceleration every ms, ``vel >> shift`` with the
+  fractional accumulator; the desired position clamped at MIN/MAX_POSITION (default ±5000 ticks) on outward
+  motion;
+* broadcasts (class 1) on the 5-slot schedule, STATUS only on change; class-7 discovery (0xFF) replies and
+  disables the PWM (G1 and G2; G2 also clears the broadcast mask); PRINT frames for the firmware's can_printf.
+
+Positions, set-points and limits are encoder ticks (int32), velocities are ticks/ms << shift (int16), PWM is in
+counts of the 1333-count modulus (±1333 = ±100 % duty). Simplifications are listed in docs/emulator.md.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import deque
+from collections.abc import Callable
+
+from jamesd.can.tables import CommandSpec, load_tables
+
+# ---------------------------------------------------------------------------------------------------------------
+# Firmware constants (facts §2-§4)
+
+G1 = "g1"
+G2 = "g2"
+GENERATIONS = (G1, G2)
+
+# Internal control modes (G1 controller.h values; G2 uses the API codes for the extra ones).
+MODE_IDLE = 0x00
+MODE_POSITION = 0x01
+MODE_VELOCITY = 0x02
+MODE_TORQUE = 0x03
+MODE_MIXED = 0x07  # G2: position trajectory + velocity, both integrated into the desired position
+MODE_DIRECT = 0x08  # G2: SET_COMMAND_POSITION streams the desired position
+MODE_FORCE_IDLE = 0x09  # G2 API request only, never a state
+MODE_HANDLE_HARD_STOPS = 0x30  # G1: over-current in position mode -> IDLE + PWM off on the next cycle
+MODE_HW_FAULT = 0xA0  # G2
+
+# Error codes read back with GET_ERROR_STATUS.
+ERROR_NONE = 0
+ERROR_UNSPECIFIED = 1
+ERROR_MODE = 2
+ERROR_FMT = 3
+ERROR_SEND = 4
+
+# Broadcast types (class 1, low nibble of the identifier); mask bit = 1 << (type - 1) (G1/G2).
+BCAST_POSITION = 1
+BCAST_PID_VAL = 2
+BCAST_STATUS = 3
+BCAST_CURRENT = 4
+BCAST_OVERFLOW = 5
+BCAST_PRINT = 6
+BCAST_VELOCITY = 7
+BCAST_PID_ERROR = 8
+
+SYNCHRO_STEPS = 5  # CAN_SYNCHRO_STEPS: the slot counter cycles 0..4, one frame per enabled type every 5 ms
+DEFAULT_MAX_POSITION = 5000  # ticks, ±, until SET_MIN/MAX_POSITION
+DEFAULT_MAX_VELOCITY = 0x7FFF
+INPOSITION_THRESHOLD = 60  # ticks (MOTION_DONE)
+PWM_MODULUS = 1333  # counts = 100 % duty
+G2_VEL_TIMEOUT_MS = 2000
+G2_STATUS_PERIOD_MS = 5000
+
+# STATUS fault bits, as the PC decodes them (facts §4).
+FAULT_UNDERVOLTAGE = 0x01
+FAULT_OVERLOAD = 0x02
+FAULT_EXTERNAL = 0x04
+FAULT_OVERCURRENT = 0x08
+CAN_TX_OVERFLOW = 0x01
+CAN_BUS_OFF = 0x02
+
+BOARD_TYPE_2DC = 2
+G1_VERSION = 0x0111  # basic 2DC build (0x0112/0x0113 add the shoulder decoupling, not emulated)
+G2_VERSION = 0x0211
+
+_I32 = struct.Struct("<i")
+_U32 = struct.Struct("<I")
+_I16 = struct.Struct("<h")
+_U16 = struct.Struct("<H")
+_POS2 = struct.Struct("<ii")
+_H2 = struct.Struct("<hh")
+_H4 = struct.Struct("<hhhh")
+_REPLY_I32 = struct.Struct("<Bi")
+_REPLY_I16 = struct.Struct("<Bh")
+_REPLY_POS = struct.Struct("<Bih")
+_PID82 = struct.Struct("<BhhhB")
+_REC_PID_ALL = 0x7F  # G2: all seven PID parameters received (kp kd ki ilim ko kr tlim) before enabling
+
+Frame = tuple[int, bytes]
+Handler = Callable[["_Axis", bytes, int, int], None]
+
+
+def _wrap16(v: int) -> int:
+    """C int16 wrap-around."""
+    return ((v + 0x8000) & 0xFFFF) - 0x8000
+
+
+def _sat16(v: int) -> int:
+    return 32767 if v > 32767 else (-32768 if v < -32768 else v)
+
+
+def _shr(v: int, k: int) -> int:
+    """The firmware's sign-symmetric right shift: -((-v) >> k) for negative v (rounds towards zero)."""
+    return v >> k if v >= 0 else -((-v) >> k)
+
+
+class _Axis:
+    """State of one motor channel, named like the firmware's globals (``_desired`` -> ``desired``)."""
+
+    __slots__ = (
+        "accel",
+        "accu",
+        "calibrated",
+        "current",
+        "curtf",
+        "desired",
+        "desired_vel",
+        "dx0",
+        "enc_offset",
+        "ended",
+        "error",
+        "fault",
+        "fault_sent",
+        "ilim",
+        "in_position",
+        "integral",
+        "kd",
+        "ki",
+        "ko",
+        "kp",
+        "kr",
+        "max_pos",
+        "max_vel",
+        "min_pos",
+        "mode",
+        "pad",
+        "pd",
+        "pid",
+        "position",
+        "prev_a",
+        "rec_pid",
+        "set_acc",
+        "set_point",
+        "set_vel",
+        "speed",
+        "stepf",
+        "tf",
+        "tlim",
+        "vel_shift",
+        "vel_timeout",
+        "vel_timer",
+        "x0",
+        "xf",
+    )
+
+    def __init__(self) -> None:
+        self.mode = MODE_IDLE
+        self.pad = False  # H-bridge output stage enabled (ENABLE_PWM_PAD)
+        self.calibrated = True  # emulated encoders are absolute (see docs/emulator.md)
+        self.position = 0  # ticks, as the firmware reads them this cycle
+        self.enc_offset = 0  # SET_ENCODER_POSITION: firmware counter - physical ticks
+        self.speed = 0  # ticks/ms (int16)
+        self.accel = 0  # ticks/ms^2 (int16)
+        self.desired = 0
+        self.set_point = 0
+        self.set_vel = 0
+        self.set_acc = 0
+        self.desired_vel = 0
+        self.accu = 0  # fractional accumulator of desired_vel >> vel_shift
+        self.max_vel = DEFAULT_MAX_VELOCITY
+        self.vel_shift = 4
+        self.min_pos = -DEFAULT_MAX_POSITION
+        self.max_pos = DEFAULT_MAX_POSITION
+        self.kp, self.kd, self.ki, self.ko, self.kr = 10, 40, 0, 0, 3
+        self.ilim = 0x7FFF
+        self.tlim = 0  # no PWM output until SET_TLIM
+        self.integral = 0
+        self.error = 0
+        self.pd = 0
+        self.pid = 0  # saturated controller output (PWM counts)
+        self.current = 0  # motor current reading (mA), from the physics
+        self.in_position = True
+        self.fault = 0  # hardware fault bits asserted now (STATUS axis byte)
+        self.fault_sent = 0  # the fault bits last reported
+        self.rec_pid = 0  # G2: which PID parameters were received
+        self.vel_timeout = G2_VEL_TIMEOUT_MS
+        self.vel_timer = 0
+        # minimum-jerk trajectory (trajectory.c): normalised time curtf in steps of stepf = 1/tf
+        self.x0 = 0
+        self.xf = 0
+        self.dx0 = 0
+        self.prev_a = 0
+        self.tf = 0.0
+        self.curtf = 0.0
+        self.stepf = 0.0
+        self.ended = True
+
+    # -- trajectory ---------------------------------------------------------------------------------------------
+
+    def _p5f(self, t: float) -> float:
+        """Minimum-jerk displacement from x0 at normalised time t, with the initial velocity dx0 (normalised)."""
+        d = self.xf - self.x0
+        v = self.dx0
+        t3 = t * t * t
+        return v * t + t3 * (10 * d - 6 * v) - t3 * t * (15 * d - 8 * v) + t3 * t * t * (6 * d - 3 * v)
+
+    def current_vel(self) -> int:
+        """The running trajectory's velocity (ticks/ms, truncated), 0 when it has ended."""
+        if self.ended or self.curtf == 0 or self.curtf >= 1.0 - self.stepf:
+            return 0
+        t = self.curtf
+        d = self.xf - self.x0
+        v = self.dx0
+        dv = v + 3 * t * t * (10 * d - 6 * v) - 4 * t ** 3 * (15 * d - 8 * v) + 5 * t ** 4 * (6 * d - 3 * v)
+        return int(dv / self.tf)
+
+    def init_trajectory(self, current: int, final: int, speed: int) -> None:
+        """Start a minimum-jerk move current -> final; duration 100*|Δ|/speed ms, velocity carried over."""
+        if speed <= 0:
+            return
+        dx0 = self.current_vel()
+        self.x0 = current
+        self.prev_a = current
+        self.xf = final
+        tf = 100.0 * abs(final - current) / float(abs(speed))  # ms (CONTROLLER_PERIOD 1)
+        self.tf = tf
+        self.dx0 = int(dx0 * tf)
+        if tf < 1:
+            self.abort_trajectory(final)
+            self.stepf = 0.0
+            return
+        self.stepf = 1.0 / tf
+        self.curtf = 0.0
+        self.ended = False
+
+    def abort_trajectory(self, limit: int) -> None:
+        self.ended = True
+        self.curtf = 0.0
+        self.xf = limit
+
+    def step_trajectory(self) -> int:
+        """Next desired position of the running trajectory (ticks)."""
+        if self.ended:
+            a = self.xf
+        elif self.curtf == 0:
+            self.curtf = self.stepf
+            a = self.x0
+        elif self.curtf < 1.0 - self.stepf:
+            a = int(self._p5f(self.curtf)) + self.x0
+            self.curtf += self.stepf
+        else:
+            self.ended = True
+            return self.xf
+        self.prev_a = a
+        return a
+
+    def step_trajectory_delta(self) -> int:
+        """Increment of the running trajectory since the last step (VELOCITY mode adds it to desired)."""
+        if self.ended:
+            a = self.xf
+        elif self.curtf == 0:
+            self.curtf = self.stepf
+            a = self.x0
+        elif self.curtf < 1.0 - self.stepf:
+            a = int(self._p5f(self.curtf)) + self.x0
+            self.curtf += self.stepf
+        else:
+            self.ended = True
+            return 0
+        delta = a - self.prev_a
+        self.prev_a = a
+        return delta
+
+    def step_velocity(self) -> int:
+        """One ms of VELOCITY_MOVE: ramp desired_vel to set_vel by set_acc, return the position increment."""
+        if self.set_vel < -self.max_vel:
+            self.set_vel = -self.max_vel
+        elif self.set_vel > self.max_vel:
+            self.set_vel = self.max_vel
+        dv = _wrap16(self.set_vel - self.desired_vel)
+        da = self.set_acc
+        if abs(dv) < da:
+            self.desired_vel = self.set_vel
+        elif dv > 0:
+            self.desired_vel = _wrap16(self.desired_vel + da)
+        else:
+            self.desired_vel = _wrap16(self.desired_vel - da)
+        v = self.desired_vel
+        s = self.vel_shift
+        av = abs(v)
+        whole = av >> s
+        frac = av - (whole << s)
+        if v > 0:
+            u0 = whole
+            accu = self.accu + frac
+        else:
+            u0 = -whole
+            accu = self.accu - frac
+        carry = abs(accu) >> s
+        if v > 0:
+            u0 += carry
+            accu -= carry << s
+        else:
+            u0 -= carry
+            accu += carry << s
+        self.accu = _wrap16(accu)
+        return u0
+
+    # -- control --------------------------------------------------------------------------------------------------
+
+    def compute_desired(self) -> None:
+        mode = self.mode
+        previous = self.desired
+        if mode == MODE_POSITION:
+            self.desired = self.step_trajectory()
+        elif mode in (MODE_VELOCITY, MODE_MIXED):
+            self.desired += self.step_trajectory_delta() + self.step_velocity()
+        elif mode != MODE_DIRECT:
+            return
+        d = self.desired
+        if d < self.min_pos and d - previous < 0:
+            self.desired = self.min_pos
+            if mode == MODE_VELOCITY:
+                self.set_vel = 0
+        if d > self.max_pos and d - previous > 0:
+            self.desired = self.max_pos
+            if mode == MODE_VELOCITY:
+                self.set_vel = 0
+
+    def compute_pid(self) -> int:
+        """compute_pid2: the PID in the firmware's integer arithmetic; returns the unsaturated output."""
+        error_old = self.error
+        e = _sat16(self.desired - self.position)
+        self.error = e
+        kr = self.kr
+        p = _shr(e * self.kp, kr)
+        d = _shr((e - error_old) * self.kd, kr)
+        ie = _sat16(_shr(e * self.ki, kr))
+        self.integral += ie
+        self.pd = p + d
+        return self.pd + self.integral
+
+    def enforce_limits(self, out: int) -> None:
+        """ENFORCE_LIMITS: anti-windup against TLIM, integral clamp to ±ILIM, output saturation to ±TLIM."""
+        tlim = self.tlim
+        if out > tlim:
+            if self.ki != 0:
+                self.integral = tlim - self.pd
+        elif out < -tlim and self.ki != 0:
+            self.integral = -tlim - self.pd
+        ilim = self.ilim
+        if self.integral >= ilim:
+            self.integral = ilim
+        elif self.integral < -ilim:
+            self.integral = -ilim
+        if out > tlim:
+            self.pid = tlim
+        elif out < -tlim:
+            self.pid = -tlim
+        else:
+            self.pid = _wrap16(out)
+
+
+class BoardFirmware:
+    """One emulated 2-axis DSP board of a given firmware generation.
+
+    Args:
+        address: CAN address (1..15; G2 1..14).
+        generation: ``"g1"`` (controller2Dc, James's most likely build) or ``"g2"`` (MC4 firmware).
+        version: firmware VERSION reported by discovery (default: G1 0x0111, G2 0x0211).
+        build: build number reported by discovery.
+        phase: initial value of the broadcast slot counter (0..4), to offset boards against each other.
+        additional_info: the 32-character GET_ADDITIONAL_INFO string.
+
+    Attributes read by the emulator every cycle: ``pwm`` (two PWM outputs in counts, 0 when the bridge is off or
+    the axis idle) and ``bridge`` (two booleans: H-bridge output stage on).
+    """
+
+    def __init__(self, address: int, generation: str = G1, *, version: int | None = None, build: int = 1,
+                 phase: int = 0, additional_info: str = "") -> None:
+        if generation not in GENERATIONS:
+            raise ValueError(f"firmware generation must be one of {GENERATIONS}, not {generation!r}")
+        top = 15 if generation == G1 else 14
+        if not 1 <= address <= top:
+            raise ValueError(f"board address must be 1..{top} for {generation}, not {address}")
+        if not 0 <= phase < SYNCHRO_STEPS:
+            raise ValueError(f"phase must be 0..{SYNCHRO_STEPS - 1}, not {phase}")
+        self.generation = generation
+        self.g2 = generation == G2
+        self.address = address
+        self.version = version if version is not None else (G2_VERSION if self.g2 else G1_VERSION)
+        self.build = build & 0xFF
+        self.axes = (_Axis(), _Axis())
+        self.mask = 0  # broadcast mask (SET_BCAST_POLICY)
+        self.counter = phase  # broadcast slot counter
+        self.error = ERROR_NONE  # _general_board_error
+        self.can_status = 0  # STATUS CAN byte (bus-off, ...)
+        self.loop_overrun = False
+        self.verbose = False
+        self.protocol_ack = False
+        self.pwm = [0, 0]
+        self.bridge = [False, False]
+        self.rx: deque[Frame] = deque()
+        self.info = bytearray(additional_info.encode("ascii", "replace")[:32].ljust(32, b"\0"))
+        self._print_id = 0
+        self._status_last: bytes | None = None
+        self._status_age = 0
+        self._out: list[Frame] = []
+        self.tables = load_tables().generation(generation)
+        self._stored_values: dict[str, tuple[int, ...]] = {}
+        self._handlers = self._build_handlers()
+        self.counters = {"accepted": 0, "unknown": 0, "format_error": 0, "mode_error": 0}
+
+    # -- public API -----------------------------------------------------------------------------------------------
+
+    def set_encoders(self, ticks0: int, ticks1: int) -> None:
+        """Set the positions the firmware sees at power-up (ticks), so that the first speed reads 0."""
+        for a, t in zip(self.axes, (ticks0, ticks1), strict=True):
+            a.position = t + a.enc_offset
+            a.desired = 0
+
+    def accepts(self, arbitration_id: int) -> bool:
+        """The board's CAN acceptance filter (G1 2Dc set_can_masks): class 0/7 to its address, class 7 broadcast."""
+        cls = arbitration_id >> 8
+        dst = arbitration_id & 0x0F
+        if cls == 0:
+            return dst == self.address
+        if cls == 7:
+            if dst == self.address:
+                return True
+            # the broadcast discovery: G1 filters class 7 from the PC (src 0) to 15; G2 takes any source
+            return dst == 0x0F and (self.g2 or (arbitration_id >> 4) & 0x0F == 0)
+        return False
+
+    def receive(self, arbitration_id: int, data: bytes) -> None:
+        """Queue one received frame (the CAN receive FIFO); it is executed at the start of the next cycle."""
+        if self.accepts(arbitration_id):
+            self.rx.append((arbitration_id, bytes(data)))
+
+    def handle_frame(self, arbitration_id: int, data: bytes) -> list[Frame]:
+        """Execute one frame now, as the CAN handler would; returns the reply frames (possibly none)."""
+        self._out = out = []
+        if self.accepts(arbitration_id):
+            self._execute(arbitration_id, bytes(data))
+        return out
+
+    def tick_1ms(self, ticks0: int, ticks1: int) -> list[Frame]:
+        """One 1 kHz control cycle with the two encoder readings (ticks); returns the frames sent this cycle.
+
+        After the call, ``pwm`` holds the two PWM outputs (counts) and ``bridge`` the output-stage states.
+        """
+        self._out = out = []
+        rx = self.rx
+        while rx:
+            ident, data = rx.popleft()
+            if not self._execute(ident, data):
+                break  # an unknown command code returns from can_interface(): the rest waits a cycle
+        a0, a1 = self.axes
+        self._axis_cycle(a0, ticks0, 0)
+        self._axis_cycle(a1, ticks1, 1)
+        if self.mask:
+            self._broadcast(out)
+        self.counter = self.counter + 1 if self.counter < SYNCHRO_STEPS - 1 else 0
+        return out
+
+    def raise_fault(self, axis: int, bits: int) -> None:
+        """Assert hardware fault bits on an axis (fault injection). Over-current also trips the axis off."""
+        a = self.axes[axis]
+        a.fault |= bits
+        if bits & FAULT_OVERCURRENT:
+            # the firmware's current check: mode IDLE, pad disabled (main.c "Big cur")
+            a.mode = MODE_HW_FAULT if self.g2 else MODE_IDLE
+            a.pad = False
+
+    def clear_fault(self, axis: int, bits: int) -> None:
+        """Release hardware fault bits on an axis."""
+        self.axes[axis].fault &= ~bits
+
+    def set_can_status(self, bits: int) -> None:
+        """Set the CAN controller status bits reported in STATUS (fault injection: bus-off = 0x02)."""
+        self.can_status = bits & 0xFF
+
+    def mode(self, axis: int) -> int:
+        """Current internal control mode of an axis."""
+        return self.axes[axis].mode
+
+    # -- the 1 ms cycle --------------------------------------------------------------------------------------------
+
+    def _axis_cycle(self, a: _Axis, ticks: int, i: int) -> None:
+        old = a.position
+        pos = ticks + a.enc_offset
+        a.position = pos
+        speed = _wrap16(pos - old)
+        a.accel = _wrap16(speed - a.speed)
+        a.speed = speed
+        mode = a.mode
+        if mode == MODE_POSITION:
+            a.in_position = a.ended and abs(pos - a.set_point) < INPOSITION_THRESHOLD
+        else:
+            a.in_position = False
+        if mode in (MODE_POSITION, MODE_VELOCITY, MODE_MIXED, MODE_DIRECT):
+            if self.g2 and (mode in (MODE_VELOCITY, MODE_MIXED)):
+                a.vel_timer += 1
+                if a.vel_timer >= a.vel_timeout:
+                    a.set_vel = 0
+            a.compute_desired()
+            out = a.compute_pid() + a.ko
+            a.pd += a.ko
+        elif mode == MODE_HANDLE_HARD_STOPS:
+            a.pad = False
+            a.mode = MODE_IDLE
+            out = 0
+        else:
+            out = 0
+        a.enforce_limits(out)
+        on = a.pad and a.mode != MODE_IDLE and a.mode != MODE_HW_FAULT
+        self.bridge[i] = a.pad
+        self.pwm[i] = a.pid if on else 0
+
+    def _broadcast(self, out: list[Frame]) -> None:
+        mask = self.mask
+        c = self.counter
+        base = 0x100 | (self.address << 4)
+        a0, a1 = self.axes
+        if c == 0:
+            if mask & 0x01:
+                out.append((base | BCAST_POSITION, _POS2.pack(a0.position, a1.position)))
+        elif c == 1:
+            if mask & 0x02:
+                if self.g2:
+                    duty0 = a0.pid * 100 // PWM_MODULUS
+                    duty1 = a1.pid * 100 // PWM_MODULUS
+                    out.append((base | BCAST_PID_VAL, _H4.pack(a0.pid, a1.pid, duty0, duty1)))
+                else:
+                    out.append((base | BCAST_PID_VAL, _H2.pack(a0.pid, a1.pid)))
+        elif c == 2:
+            if mask & 0x04:
+                self._status(out, base)
+        elif c == 3:
+            if mask & 0x08:
+                if self.g2:
+                    out.append((base | BCAST_CURRENT, _H4.pack(_sat16(a0.current), _sat16(a1.current), 0, 0)))
+                else:
+                    out.append((base | BCAST_CURRENT, _H4.pack(_sat16(a0.current), _sat16(a1.current),
+                                                               a0.error, a1.error)))
+            if self.g2:
+                if mask & 0x80:
+                    out.append((base | BCAST_PID_ERROR, _H4.pack(a0.error, a1.error, 0, 0)))
+                if mask & 0x40:
+                    self._velocity(out, base)
+        elif c == 4 and mask & 0x40 and not self.g2:
+            self._velocity(out, base)
+
+    def _velocity(self, out: list[Frame], base: int) -> None:
+        a0, a1 = self.axes
+        out.append((base | BCAST_VELOCITY, _H4.pack(a0.speed, a1.speed, a0.accel, a1.accel)))
+
+    def _status(self, out: list[Frame], base: int) -> None:
+        a0, a1 = self.axes
+        if self.g2:
+            payload = bytes((a0.fault, _api_mode(a0.mode), a1.fault, _api_mode(a1.mode), self.can_status,
+                             1 if self.loop_overrun else 0, 0, 0))
+            self._status_age += SYNCHRO_STEPS
+            if payload != self._status_last or self._status_age >= G2_STATUS_PERIOD_MS:
+                self._status_last = payload
+                self._status_age = 0
+                out.append((base | BCAST_STATUS, payload))
+            return
+        # G1: a new fault is reported once (its bits), its clearing once (0); CAN status and overrun every slot
+        send = False
+        b0 = b2 = 0
+        for k, a in enumerate((a0, a1)):
+            if a.fault != a.fault_sent:
+                send = True
+                if a.fault & ~a.fault_sent:
+                    if k == 0:
+                        b0 = a.fault
+                    else:
+                        b2 = a.fault
+                a.fault_sent = a.fault
+        if self.can_status:
+            send = True
+        if self.loop_overrun:
+            send = True
+        if send:
+            out.append((base | BCAST_STATUS, bytes((b0, 0, b2, 0, self.can_status, 1 if self.loop_overrun else 0))))
+
+    def _printf(self, text: str) -> None:
+        """can_printf: PRINT broadcasts (type 6) of up to 6 characters each, when the mask enables PRINT."""
+        if not self.mask & 0x20:
+            return
+        raw = text.encode("ascii")
+        chunks = [raw[i:i + 6] for i in range(0, len(raw), 6)] or [b""]
+        sid = self._print_id
+        self._print_id = (sid + 1) & 0x0F
+        ident = 0x100 | (self.address << 4) | BCAST_PRINT
+        for k, chunk in enumerate(chunks):
+            d0 = 0x86 if k == len(chunks) - 1 else 0x06
+            self._out.append((ident, bytes((d0, (k & 0x0F) | (sid << 4))) + chunk))
+
+    # -- command dispatch ------------------------------------------------------------------------------------------
+
+    def _execute(self, ident: int, data: bytes) -> bool:
+        """Run one accepted frame. Returns False when the firmware would leave the CAN handler (unknown code)."""
+        n = len(data)
+        if n == 0:
+            return True
+        if ident >> 8 == 7:
+            self._bootloader(ident, data)
+            return True
+        entry = self._handlers.get(data[0] & 0x7F)
+        if entry is None:
+            self.counters["unknown"] += 1
+            return False
+        handler, length = entry
+        if length and n != length:
+            self._fmt()
+            return True
+        self.counters["accepted"] += 1
+        handler(self.axes[1 if data[0] & 0x80 else 0], data, n, ((ident >> 4) & 0x0F) | (self.address << 4))
+        return True
+
+    def _bootloader(self, ident: int, data: bytes) -> None:
+        src = (ident >> 4) & 0x0F
+        dst = ident & 0x0F
+        reply = 0x700 | (self.address << 4) | src
+        cmd = data[0]
+        if cmd == 0xFF:
+            ver = self.version
+            self._out.append((reply, bytes((0xFF, BOARD_TYPE_2DC, (ver >> 8) & 0xFF, ver & 0xFF, self.build))))
+            for a in self.axes:
+                a.pad = False
+            self.error = ERROR_NONE
+            if self.g2:
+                self.mask = 0
+            else:
+                self._printf("PWM DISABLED ON CANLOADER REQUEST")
+        elif cmd == 4 and dst == self.address:
+            self._out.append((reply, bytes((4, 1))))
+
+    def _build_handlers(self) -> dict[int, tuple[Handler, int]]:
+        """code -> (handler, required frame length or 0), for the commands the tables give this generation.
+
+        The codes and lengths come from the shared protocol tables (firmware_proto/james_mc.toml); setters (a
+        payload after data[0]) demand their exact length, payload-less commands and getters take any length,
+        as the firmware's handlers do.
+        """
+        own: dict[str, Handler] = {
+            "NO_MESSAGE": self._no_message,
+            "TOGGLE_VERBOSE": self._toggle_verbose,
+            "CALIBRATE_ENCODER": self._calibrate,
+            "GET_CONTROL_MODE": self._get_control_mode,
+            "MOTION_DONE": self._motion_done,
+            "WRITE_FLASH_MEM": self._flash,
+            "READ_FLASH_MEM": self._flash,
+            "GET_ADDITIONAL_INFO": self._get_info,
+            "SET_ADDITIONAL_INFO": self._set_info,
+            "GET_ENCODER_POSITION": self._get_encoder_position,
+            "SET_DESIRED_POSITION": self._setter32("set_point"),
+            "GET_DESIRED_POSITION": self._getter32("set_point"),
+            "SET_DESIRED_VELOCITY": self._setter16("set_vel"),
+            "GET_DESIRED_VELOCITY": self._getter16("set_vel"),
+            "SET_DESIRED_ACCELER": self._setter16("set_acc"),
+            "GET_DESIRED_ACCELER": self._getter16("set_acc"),
+            "POSITION_MOVE": self._position_move,
+            "VELOCITY_MOVE": self._velocity_move,
+            "SET_COMMAND_POSITION": self._set_command_position,
+            "SET_ENCODER_POSITION": self._set_encoder_position,
+            "SET_P_GAIN": self._setter16("kp", 0x01),
+            "GET_P_GAIN": self._getter16("kp"),
+            "SET_D_GAIN": self._setter16("kd", 0x02),
+            "GET_D_GAIN": self._getter16("kd"),
+            "SET_I_GAIN": self._set_ki,
+            "GET_I_GAIN": self._getter16("ki"),
+            "SET_ILIM_GAIN": self._setter16("ilim", 0x08),
+            "GET_ILIM_GAIN": self._getter16("ilim"),
+            "SET_OFFSET": self._setter16("ko", 0x10),
+            "GET_OFFSET": self._getter16("ko"),
+            "SET_SCALE": self._setter16("kr", 0x20),
+            "GET_SCALE": self._getter16("kr"),
+            "SET_TLIM": self._setter16("tlim", 0x40),
+            "GET_TLIM": self._getter16("tlim"),
+            "SET_BOARD_ID": self._set_board_id,
+            "GET_BOARD_ID": self._get_board_id,
+            "GET_PID_ERROR": self._getter16("error"),
+            "GET_ERROR_STATUS": self._get_error_status,
+            "GET_ENCODER_VELOCITY": self._getter16("speed"),
+            "GET_PID_OUTPUT": self._getter16("pid"),
+            "SET_MIN_POSITION": self._setter32("min_pos"),
+            "GET_MIN_POSITION": self._getter32("min_pos"),
+            "SET_MAX_POSITION": self._setter32("max_pos"),
+            "GET_MAX_POSITION": self._getter32("max_pos"),
+            "SET_MAX_VELOCITY": self._setter16("max_vel"),
+            "GET_MAX_VELOCITY": self._getter16("max_vel"),
+            "SET_CURRENT_LIMIT": self._set_current_limit,
+            "SET_BCAST_POLICY": self._set_bcast_policy,
+            "SET_VEL_SHIFT": self._set_vel_shift,
+            # G1
+            "CONTROLLER_RUN": self._controller_run,
+            "CONTROLLER_IDLE": self._controller_idle,
+            "ENABLE_PWM_PAD": self._enable_pwm,
+            "DISABLE_PWM_PAD": self._disable_pwm,
+            # G2
+            "SET_CONTROL_MODE": self._set_control_mode,
+            "STOP_TRAJECTORY": self._stop_trajectory,
+            "SET_POS_PID": self._set_pos_pid,
+            "GET_POS_PID": self._get_pos_pid,
+            "SET_POS_PIDLIMITS": self._set_pos_pidlimits,
+            "GET_POS_PIDLIMITS": self._get_pos_pidlimits,
+            "SET_VEL_TIMEOUT": self._set_vel_timeout,
+            "GET_FIRMWARE_VERSION": self._get_firmware_version,
+        }
+        table: dict[int, tuple[Handler, int]] = {}
+        for name, spec in self.tables.commands.items():
+            handler = own.get(name)
+            if handler is None:
+                # a G2 command outside the arm's position/velocity control (torque, PWM limit, motor-side
+                # limits, estimator shifts): stored and read back, no effect on the emulated control
+                handler = self._stored(spec)
+            table[spec.code] = (handler, spec.length if spec.length > 1 else 0)
+        return table
+
+    # -- handler helpers -------------------------------------------------------------------------------------------
+
+    def _fmt(self) -> None:
+        self.error = ERROR_FMT
+        self.counters["format_error"] += 1
+
+    def _mode_error(self) -> None:
+        self.error = ERROR_MODE
+        self.counters["mode_error"] += 1
+
+    def _setter16(self, name: str, pid_bit: int = 0) -> Handler:
+        def handler(a: _Axis, data: bytes, n: int, reply: int) -> None:
+            setattr(a, name, _I16.unpack_from(data, 1)[0])
+            a.rec_pid |= pid_bit
+            self.error = ERROR_NONE
+        return handler
+
+    def _setter32(self, name: str) -> Handler:
+        def handler(a: _Axis, data: bytes, n: int, reply: int) -> None:
+            setattr(a, name, _I32.unpack_from(data, 1)[0])
+            self.error = ERROR_NONE
+        return handler
+
+    def _getter16(self, name: str) -> Handler:
+        def handler(a: _Axis, data: bytes, n: int, reply: int) -> None:
+            self._out.append((reply, _REPLY_I16.pack(data[0], _wrap16(getattr(a, name)))))
+            self.error = ERROR_NONE
+        return handler
+
+    def _getter32(self, name: str) -> Handler:
+        def handler(a: _Axis, data: bytes, n: int, reply: int) -> None:
+            self._out.append((reply, _REPLY_I32.pack(data[0], getattr(a, name))))
+            self.error = ERROR_NONE
+        return handler
+
+    def _hold(self, a: _Axis) -> None:
+        """Hold the current position: desired = set-point = position, integral 0, trajectory reset."""
+        a.desired = a.position
+        a.set_point = a.position
+        a.integral = 0
+        a.init_trajectory(a.position, a.position, 1)
+
+    # -- handlers (all generations) --------------------------------------------------------------------------------
+
+    def _no_message(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        if not self.g2:
+            self.error = ERROR_UNSPECIFIED
+
+    def _toggle_verbose(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self.verbose = not self.verbose
+
+    def _calibrate(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        # The emulated encoders are absolute: calibration completes at once (mode POSITION holding position).
+        a.calibrated = True
+        a.mode = MODE_POSITION
+        self._hold(a)
+        self.error = ERROR_NONE
+
+    def _get_control_mode(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        if self.g2:
+            self._out.append((reply, bytes((data[0], _api_mode(a.mode), 0))))
+        else:
+            self._out.append((reply, bytes((data[0], a.mode))))
+        self.error = ERROR_NONE
+
+    def _motion_done(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self._out.append((reply, _REPLY_I16.pack(data[0], 1 if a.in_position else 0)))
+        self.error = ERROR_NONE
+
+    def _flash(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self.error = ERROR_NONE
+
+    def _get_info(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        for k in range(8):
+            self._out.append((reply, bytes((data[0], k)) + bytes(self.info[4 * k:4 * k + 4])))
+
+    def _set_info(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        if n == 6 and data[1] < 8:
+            k = data[1]
+            self.info[4 * k:4 * k + 4] = data[2:6]
+
+    def _get_encoder_position(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self._out.append((reply, _REPLY_POS.pack(data[0], a.position, a.speed)))
+        self.error = ERROR_NONE
+
+    def _position_move(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        if self.g2:
+            if a.mode not in (MODE_POSITION, MODE_MIXED):
+                self._mode_error()
+                return
+        elif a.mode == MODE_IDLE:
+            self._mode_error()
+            return
+        else:
+            a.mode = MODE_POSITION
+        target, speed = _I32.unpack_from(data, 1)[0], _I16.unpack_from(data, 5)[0]
+        if target < a.min_pos:
+            target = a.min_pos
+        elif target > a.max_pos:
+            target = a.max_pos
+        a.set_point = target
+        a.set_vel = speed if speed >= 1 else 1
+        a.set_acc = 0
+        a.init_trajectory(a.desired, target, a.set_vel)
+        self.error = ERROR_NONE
+
+    def _velocity_move(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        if self.g2:
+            if a.mode not in (MODE_VELOCITY, MODE_MIXED):
+                self._mode_error()
+                return
+            a.vel_timer = 0
+        elif a.mode == MODE_IDLE:
+            self._mode_error()
+            return
+        else:
+            if a.mode == MODE_POSITION:
+                a.desired_vel = 0
+            a.mode = MODE_VELOCITY
+        a.set_point = 0
+        a.set_vel, a.set_acc = _H2.unpack_from(data, 1)
+        self.error = ERROR_NONE
+
+    def _set_command_position(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        if self.g2 and a.mode != MODE_DIRECT:
+            self._mode_error()
+            return
+        a.desired = _I32.unpack_from(data, 1)[0]
+        a.abort_trajectory(a.desired)
+        self.error = ERROR_NONE
+
+    def _set_encoder_position(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        value = _I32.unpack_from(data, 1)[0]
+        a.enc_offset += value - a.position
+        a.position = value
+        a.integral = 0
+        self.error = ERROR_NONE
+
+    def _set_ki(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        a.ki = _I16.unpack_from(data, 1)[0]
+        a.integral = 0
+        a.rec_pid |= 0x04
+        self.error = ERROR_NONE
+
+    def _set_board_id(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        top = 14 if self.g2 else 15
+        if 1 <= data[1] <= top:
+            self.address = data[1]
+        self.error = ERROR_NONE
+
+    def _get_board_id(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self._out.append((reply, bytes((data[0], self.address))))
+        self.error = ERROR_NONE
+
+    def _get_error_status(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self._out.append((reply, bytes((data[0], 0, self.error))))
+        self.error = ERROR_NONE
+
+    def _set_current_limit(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        # G1 2Dc: only the current-reading conversion factor; the 4 A trip threshold is fixed.
+        self.error = ERROR_NONE
+
+    def _set_bcast_policy(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self.mask = _U32.unpack_from(data, 1)[0]
+        self.error = ERROR_NONE
+
+    def _set_vel_shift(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        # G1-2Dc takes one byte (len 2), G2 an int16 (len 3)
+        value = _U16.unpack_from(data, 1)[0] if self.g2 else data[1]
+        if 0 <= value <= 16:
+            a.vel_shift = value
+        self.error = ERROR_NONE
+
+    # -- G1 only ---------------------------------------------------------------------------------------------------
+
+    def _controller_run(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        if a.mode != MODE_IDLE:
+            self._mode_error()
+            return
+        a.mode = MODE_POSITION
+        self._hold(a)
+        self.error = ERROR_NONE
+
+    def _controller_idle(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        if a.mode == MODE_IDLE:
+            self._mode_error()
+            return
+        a.mode = MODE_IDLE
+        self.error = ERROR_NONE
+
+    def _enable_pwm(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        a.pad = True
+        self._hold(a)
+        self.error = ERROR_NONE
+        self._printf(f"PWM ENABLED AXIS:{self.axes.index(a)}")
+
+    def _disable_pwm(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        a.pad = False
+        self.error = ERROR_NONE
+        self._printf(f"PWM DISABLED AXIS:{self.axes.index(a)}")
+
+    # -- G2 only ---------------------------------------------------------------------------------------------------
+
+    def _set_control_mode(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        api = data[1]
+        value = _FW_FROM_API.get(api)
+        if value is None:
+            self._mode_error()  # torque/impedance/open-loop modes are not emulated
+            return
+        if a.mode == MODE_IDLE:
+            if value != MODE_IDLE:
+                if a.rec_pid != _REC_PID_ALL:
+                    a.mode = MODE_HW_FAULT  # "PID IS NOT SET"
+                    return
+                a.pad = True
+                self._g2_set_mode(a, value)
+            return
+        if a.mode == MODE_HW_FAULT:
+            if api == MODE_FORCE_IDLE:
+                a.pad = False
+                self._g2_set_mode(a, MODE_IDLE)
+            return
+        if value == MODE_IDLE:
+            a.pad = False
+        self._g2_set_mode(a, value)
+
+    def _g2_set_mode(self, a: _Axis, value: int) -> None:
+        a.mode = value
+        a.desired_vel = 0
+        self._hold(a)
+        self.error = ERROR_NONE
+
+    def _stop_trajectory(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        a.set_vel = 0
+        a.set_acc = 0
+        a.desired_vel = 0
+        a.desired = a.position
+        a.set_point = a.position
+        a.abort_trajectory(a.position)
+        self.error = ERROR_NONE
+
+    def _set_pos_pid(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        _, a.kp, a.ki, a.kd, a.kr = _PID82.unpack(data)
+        a.integral = 0
+        a.rec_pid |= 0x01 | 0x02 | 0x04 | 0x20
+        self.error = ERROR_NONE
+
+    def _get_pos_pid(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self._out.append((reply, _PID82.pack(data[0], a.kp, a.ki, a.kd, a.kr & 0xFF)))
+
+    def _set_pos_pidlimits(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        _, a.ko, a.tlim, a.ilim, _ = _PID82.unpack(data)
+        a.rec_pid |= 0x08 | 0x10 | 0x40
+        self.error = ERROR_NONE
+
+    def _get_pos_pidlimits(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        self._out.append((reply, _PID82.pack(data[0], a.ko, a.tlim, a.ilim, 0)))
+
+    def _set_vel_timeout(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        a.vel_timeout = max(1, _I16.unpack_from(data, 1)[0])
+        self.error = ERROR_NONE
+
+    def _get_firmware_version(self, a: _Axis, data: bytes, n: int, reply: int) -> None:
+        mine = self.tables.can_protocol or (0, 0)
+        self.protocol_ack = (data[1], data[2]) == mine
+        ver = self.version
+        self._out.append((reply, bytes((data[0], BOARD_TYPE_2DC, (ver >> 8) & 0xFF, ver & 0xFF, self.build,
+                                        mine[0], mine[1], 1 if self.protocol_ack else 0))))
+
+    def _stored(self, spec: CommandSpec) -> Handler:
+        """A command kept only as data: SET_x stores its payload, GET_x replies with what SET_x stored."""
+        name = spec.name
+        if spec.reply is None:
+            def store(a: _Axis, data: bytes, n: int, reply: int) -> None:
+                self._stored_values[f"{name[4:] if name.startswith('SET_') else name}:{self.axes.index(a)}"] = (
+                    spec.request.unpack(data, 1) if spec.request.size else ())
+                self.error = ERROR_NONE
+            return store
+        layout = spec.reply
+
+        def recall(a: _Axis, data: bytes, n: int, reply: int) -> None:
+            key = f"{name[4:] if name.startswith('GET_') else name}:{self.axes.index(a)}"
+            values = self._stored_values.get(key, (0,) * len(layout.fields))
+            if len(values) != len(layout.fields):
+                values = (0,) * len(layout.fields)
+            self._out.append((reply, bytes((data[0],)) + layout.pack(*values)))
+            self.error = ERROR_NONE
+        return recall
+
+
+_API_FROM_FW = {MODE_IDLE: 0x00, MODE_POSITION: 0x01, MODE_VELOCITY: 0x02, MODE_TORQUE: 0x03, MODE_MIXED: 0x07,
+                MODE_DIRECT: 0x08, MODE_HW_FAULT: 0xA0, MODE_HANDLE_HARD_STOPS: 0x60}
+_FW_FROM_API = {0x00: MODE_IDLE, 0x01: MODE_POSITION, 0x02: MODE_VELOCITY, 0x07: MODE_MIXED, 0x08: MODE_DIRECT,
+                MODE_FORCE_IDLE: MODE_IDLE}
+
+
+def _api_mode(mode: int) -> int:
+    """Internal mode -> the G2 API code on the wire (GET_CONTROL_MODE, STATUS)."""
+    return _API_FROM_FW.get(mode, 0xFF)
