@@ -1,0 +1,185 @@
+"""The CAN bus: any python-can interface, 1 Mbit/s, with optional candump recording of every frame in and out.
+
+``jamesd --can can0`` opens SocketCAN channel ``can0`` (James's ESD CAN-USB has a SocketCAN driver);
+``--can-interface NAME --can-channel CH`` opens any other python-can interface (pcan, kvaser, slcan,
+udp_multicast, virtual, ...). :func:`add_bus_arguments` / :func:`can_config_from_args` implement exactly these
+options for the command line; :func:`open_bus` opens the bus described by a :class:`jamesd.config.CanConfig`.
+
+:class:`CanBus` never raises into the control loop: a failed send or receive is counted and reported as
+``False`` / ``None``. With ``record=PATH`` every frame received and sent is appended to a candump-format log
+(python-can's :class:`can.CanutilsLogWriter`), received frames flagged ``R`` and sent frames ``T``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import can
+
+from jamesd.config import CanConfig
+
+__all__ = ["BusError", "CanBus", "add_bus_arguments", "board_filters", "can_config_from_args", "open_bus"]
+
+
+class BusError(RuntimeError):
+    """The CAN interface could not be opened; the message names the interface and channel."""
+
+
+class CanBus:
+    """A python-can bus with counters and optional recording.
+
+    Args:
+        bus: an open python-can bus (any interface).
+        record: path of a candump-format log to write every frame in and out to (``None``: no recording).
+        clock: wall clock (s) used to timestamp sent frames in the recording.
+        label: channel name written in the recording (``can0``); sanitised to one word.
+
+    Attributes:
+        sent, received: frames sent / received.
+        send_errors, recv_errors: failed sends (bus full, bus-off, ...) / receive errors.
+    """
+
+    def __init__(self, bus: can.BusABC, record: str | Path | None = None,
+                 clock: Callable[[], float] = time.time, label: str = "can0") -> None:
+        self.bus = bus
+        self.clock = clock
+        self.channel_name = "".join(c if c.isalnum() or c in "_-." else "_" for c in label) or "can0"
+        self._writer: can.CanutilsLogWriter | None = None
+        if record is not None:
+            try:
+                self._writer = can.CanutilsLogWriter(str(record), channel=self.channel_name, append=False)
+            except OSError as exc:
+                raise BusError(f"cannot write the CAN recording {record}: {exc.strerror}") from None
+        self.sent = 0
+        self.received = 0
+        self.send_errors = 0
+        self.recv_errors = 0
+        self.last_error: str = ""
+
+    def send(self, msg: can.Message, timeout: float | None = 0.0) -> bool:
+        """Send one frame; ``False`` (counted, never raised) when the interface refuses it."""
+        try:
+            self.bus.send(msg, timeout=timeout)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.send_errors += 1
+            self.last_error = f"send: {exc}"
+            return False
+        self.sent += 1
+        if self._writer is not None:
+            msg.is_rx = False
+            msg.timestamp = self.clock()
+            self._writer.on_message_received(msg)
+        return True
+
+    def recv(self, timeout: float | None = 0.0) -> can.Message | None:
+        """Receive one frame, waiting at most ``timeout`` s (0 = non-blocking); ``None`` when there is none."""
+        try:
+            msg = self.bus.recv(timeout=timeout)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.recv_errors += 1
+            self.last_error = f"recv: {exc}"
+            return None
+        if msg is None:
+            return None
+        self.received += 1
+        if self._writer is not None:
+            msg.is_rx = True
+            self._writer.on_message_received(msg)
+        return msg
+
+    def drain(self) -> int:
+        """Discard every frame already received (recorded if recording); returns how many."""
+        n = 0
+        while self.recv(0.0) is not None:
+            n += 1
+        return n
+
+    def close(self) -> None:
+        """Flush and close the recording, shut the bus down. Idempotent."""
+        if self._writer is not None:
+            self._writer.stop()
+            self._writer = None
+        self.bus.shutdown()
+
+    def __enter__(self) -> CanBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def board_filters(boards: Iterable[int], pc_address: int = 0) -> list[dict[str, int]]:
+    """python-can acceptance filters for what the driver reads: broadcasts of ``boards`` and their replies to the PC.
+
+    Per board ``b``: class 1 from ``b`` (any type), class 0 from ``b`` to the PC, class 7 from ``b`` to the PC.
+    """
+    out: list[dict[str, int]] = []
+    for b in boards:
+        out.append({"can_id": 0x100 | (b << 4), "can_mask": 0x7F0, "extended": False})
+        out.append({"can_id": (b << 4) | pc_address, "can_mask": 0x7FF, "extended": False})
+        out.append({"can_id": 0x700 | (b << 4) | pc_address, "can_mask": 0x7FF, "extended": False})
+    return out
+
+
+def open_bus(cfg: CanConfig, record: str | Path | None = None, filters: list[dict[str, int]] | None = None,
+             **kwargs: object) -> CanBus:
+    """Open the python-can bus ``cfg.interface`` / ``cfg.channel`` at ``cfg.bitrate``.
+
+    Args:
+        cfg: the CAN configuration.
+        record: optional candump-format recording of every frame in and out.
+        filters: optional python-can acceptance filters (e.g. :func:`board_filters`).
+        kwargs: extra interface options passed to :class:`can.Bus` (e.g. ``receive_own_messages``).
+
+    Raises:
+        BusError: the interface is unknown or the channel cannot be opened (the message says which).
+    """
+    options: dict[str, object] = dict(kwargs)
+    if cfg.interface != "socketcan":  # SocketCAN's bit rate is set with `ip link`, not by the application
+        options["bitrate"] = cfg.bitrate
+    try:
+        bus = can.Bus(interface=cfg.interface, channel=cfg.channel, can_filters=filters, **options)
+    except Exception as exc:  # python-can raises many types (CanError, OSError, ImportError, ValueError, ...)
+        hint = ""
+        if cfg.interface == "socketcan":
+            hint = (f" (is the interface up? `sudo ip link set {cfg.channel} up type can bitrate {cfg.bitrate}`)")
+        raise BusError(f"cannot open CAN interface {cfg.interface!r} channel {cfg.channel!r}: "
+                       f"{type(exc).__name__}: {exc}{hint}") from None
+    return CanBus(bus, record=record, label=str(cfg.channel))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Command line
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--can IFACE``, ``--can-interface NAME``, ``--can-channel CH`` and ``--can-record PATH``."""
+    g = parser.add_argument_group("CAN bus")
+    g.add_argument("--can", metavar="IFACE", help="SocketCAN network interface (e.g. can0): the robot's ESD CAN-USB")
+    g.add_argument("--can-interface", metavar="NAME",
+                   help="any python-can interface (pcan, kvaser, slcan, udp_multicast, virtual, ...)")
+    g.add_argument("--can-channel", metavar="CH", help="channel of --can-interface")
+    g.add_argument("--can-record", metavar="PATH", help="record every CAN frame in and out (candump format)")
+
+
+def can_config_from_args(args: argparse.Namespace, base: CanConfig) -> CanConfig:
+    """The CanConfig selected by the options of :func:`add_bus_arguments` on top of ``base``.
+
+    Raises:
+        ValueError: ``--can`` combined with ``--can-interface``, or ``--can-channel`` without an interface.
+    """
+    iface = getattr(args, "can", None)
+    name = getattr(args, "can_interface", None)
+    channel = getattr(args, "can_channel", None)
+    if iface and (name or channel):
+        raise ValueError("--can IFACE selects SocketCAN; use --can-interface/--can-channel for other interfaces")
+    if iface:
+        return dataclasses.replace(base, interface="socketcan", channel=iface)
+    if channel and not name:
+        raise ValueError("--can-channel needs --can-interface")
+    if name:
+        return dataclasses.replace(base, interface=name, channel=channel or base.channel)
+    return base

@@ -1,0 +1,500 @@
+"""The boards' CAN protocol codec: frames <-> typed messages, per firmware generation.
+
+Built from the protocol tables (:mod:`jamesd.can.tables`, ``firmware_proto/james_mc.toml``). One :class:`Codec`
+per bus and generation (``g1`` = controller2Dc 2009, ``g2`` = MC4); the bootloader discovery reply is decoded for
+every generation (``g0`` included) because it is how the generation is fingerprinted.
+
+Decoding never raises: a frame that is not ours or not valid becomes a :class:`Rejected` with a :class:`Reject`
+reason, counted per reason in :attr:`Codec.rejected`. Encoding the per-tick commands (:meth:`Codec.position_move`,
+:meth:`Codec.velocity_move`) saturates to the wire ranges instead of raising; the generic :meth:`Codec.encode`
+checks its arguments and raises :class:`ValueError` (it is used at bring-up, not in the loop).
+
+Wire units (facts §5), the helpers below convert from SI-derived tick rates:
+
+* POSITION_MOVE: position in encoder ticks (int32), speed in 10 ticks/s (int16, at least 1);
+* VELOCITY_MOVE: velocity = (ticks/s)/1000·2^shift, acceleration = (ticks/s²)/1e6·2^shift (int16, at least 1);
+* ticks of a joint: ``ticks = (board_deg + zero)·encoder`` (:class:`jamesd.config.JointConfig`).
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from collections.abc import Collection
+from typing import NamedTuple
+
+import can
+
+from jamesd.can.tables import CommandSpec, GenerationTables, Layout, ProtocolTables, load_tables
+
+__all__ = [
+    "BootloaderReply",
+    "BootloaderRequest",
+    "Broadcast",
+    "Codec",
+    "Command",
+    "CurrentBroadcast",
+    "DiscoveryReply",
+    "PidBroadcast",
+    "PidErrorBroadcast",
+    "PositionBroadcast",
+    "RawBroadcast",
+    "Reject",
+    "Rejected",
+    "Reply",
+    "StatusBroadcast",
+    "VelocityBroadcast",
+    "position_move_speed",
+    "saturate",
+    "velocity_move_accel",
+    "velocity_move_velocity",
+]
+
+I16_MIN, I16_MAX = -0x8000, 0x7FFF
+I32_MIN, I32_MAX = -0x8000_0000, 0x7FFF_FFFF
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Wire-unit conversions (pure functions)
+
+def _round(x: float) -> int:
+    """Round half away from zero (the PC's S_16/S_32 casts)."""
+    return int(x + 0.5) if x >= 0.0 else int(x - 0.5)
+
+
+def saturate(x: float, lo: int, hi: int) -> int:
+    """Round ``x`` and clamp it to [lo, hi]; NaN gives 0."""
+    if x != x:  # NaN
+        return 0
+    if x >= hi:
+        return hi
+    if x <= lo:
+        return lo
+    return _round(x)
+
+
+def position_move_speed(ticks_per_s: float) -> int:
+    """POSITION_MOVE speed field for a speed magnitude in ticks/s: units of 10 ticks/s, int16, at least 1."""
+    return max(1, saturate(abs(ticks_per_s) / 10.0, I16_MIN, I16_MAX))
+
+
+def velocity_move_velocity(ticks_per_s: float, shift: int) -> int:
+    """VELOCITY_MOVE velocity field: (ticks/s)/1000·2^shift, int16 saturating."""
+    return saturate(ticks_per_s * ((1 << shift) / 1000.0), I16_MIN, I16_MAX)
+
+
+def velocity_move_accel(ticks_per_s2: float, shift: int) -> int:
+    """VELOCITY_MOVE acceleration field: (ticks/s²)/1e6·2^shift, int16, at least 1."""
+    return max(1, saturate(abs(ticks_per_s2) * ((1 << shift) / 1e6), I16_MIN, I16_MAX))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Typed messages (NamedTuples: immutable and cheap to build per frame)
+
+class PositionBroadcast(NamedTuple):
+    """POSITION broadcast: encoder ticks of both axes of ``board``."""
+
+    board: int
+    ticks0: int
+    ticks1: int
+
+
+class VelocityBroadcast(NamedTuple):
+    """VELOCITY broadcast in wire units (G1-2Dc: ticks/ms and ticks/ms²; see GenerationTables factors)."""
+
+    board: int
+    speed0: int
+    speed1: int
+    accel0: int
+    accel1: int
+
+
+class StatusBroadcast(NamedTuple):
+    """STATUS broadcast: fault bits per axis (``status_bits.axis``), CAN and board bytes; G2 also modes."""
+
+    board: int
+    fault0: int
+    fault1: int
+    can_status: int
+    board_status: int
+    mode0: int | None = None
+    mode1: int | None = None
+    can_tx_errors: int | None = None
+    can_rx_errors: int | None = None
+
+
+class PidBroadcast(NamedTuple):
+    """PID_VAL broadcast: PID output of both axes in PWM counts (±1333 = 100 % duty)."""
+
+    board: int
+    pid0: int
+    pid1: int
+
+
+class CurrentBroadcast(NamedTuple):
+    """CURRENT broadcast: currents (board units) and, on G1, the position errors (ticks)."""
+
+    board: int
+    current0: int
+    current1: int
+    pos_error0: int
+    pos_error1: int
+
+
+class PidErrorBroadcast(NamedTuple):
+    """PID_ERROR broadcast (G2): position and torque errors of both axes."""
+
+    board: int
+    pos_error0: int
+    pos_error1: int
+    torque_error0: int
+    torque_error1: int
+
+
+class RawBroadcast(NamedTuple):
+    """A broadcast without a fixed layout (OVERFLOW, PRINT): its raw bytes."""
+
+    board: int
+    name: str
+    data: bytes
+
+
+Broadcast = (PositionBroadcast | VelocityBroadcast | StatusBroadcast | PidBroadcast | CurrentBroadcast
+             | PidErrorBroadcast | RawBroadcast)
+
+
+class Command(NamedTuple):
+    """A polling command from the PC to ``board`` (decoded from the wire, e.g. from a recording)."""
+
+    board: int
+    channel: int
+    name: str
+    values: tuple[int, ...]
+    fields: tuple[str, ...]
+
+
+class Reply(NamedTuple):
+    """A board's reply to a GET-type command: matched by (``board``, ``data0``) to its request."""
+
+    board: int
+    channel: int
+    name: str
+    data0: int
+    values: tuple[int, ...]
+    fields: tuple[str, ...]
+
+    def value(self, field: str) -> int:
+        """The value of ``field``."""
+        return self.values[self.fields.index(field)]
+
+
+class BootloaderRequest(NamedTuple):
+    """A class-7 request from ``source`` to ``destination`` (15 = all boards); ``code`` = data[0]."""
+
+    source: int
+    destination: int
+    code: int
+    data: bytes
+
+
+class DiscoveryReply(NamedTuple):
+    """The reply to bootloader discovery (0xFF): fingerprints the firmware generation.
+
+    ``generation`` is ``g0`` (4 bytes) or ``g1`` (5 bytes; G2 boards answer in the same layout);
+    ``version`` = hi << 8 | lo (e.g. 0x0112).
+    """
+
+    board: int
+    generation: str
+    board_type: int
+    version: int
+    build: int
+
+
+class BootloaderReply(NamedTuple):
+    """Any other class-7 frame a board sends to the PC (e.g. the ping reply [4, 1])."""
+
+    board: int
+    code: int
+    data: bytes
+
+
+class Reject(enum.IntEnum):
+    """Why a frame was not decoded."""
+
+    EXTENDED_ID = 0       #: 29-bit identifier: the boards speak CAN 2.0A only
+    NOT_DATA = 1          #: remote or error frame
+    FOREIGN_CLASS = 2     #: a message class this codec does not handle (analog sensors, skin, ...)
+    NOT_ADDRESSED = 3     #: class 0/7 frame between other nodes
+    FOREIGN_SOURCE = 4    #: from a board that is not ours
+    UNKNOWN_CODE = 5      #: command code unknown in this generation
+    UNKNOWN_TYPE = 6      #: broadcast type unknown in this generation
+    WRONG_LENGTH = 7      #: length does not match the table
+    UNEXPECTED_REPLY = 8  #: a board "replied" with a code that has no reply
+    EMPTY = 9             #: class 0/7 frame without data[0]
+
+
+class Rejected(NamedTuple):
+    """A frame that was not decoded, with the reason."""
+
+    reason: Reject
+    arbitration_id: int
+    data: bytes
+
+
+Decoded = (Broadcast | Command | Reply | BootloaderRequest | DiscoveryReply | BootloaderReply | Rejected)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The codec
+
+class Codec:
+    """Encode and decode the frames of one firmware generation.
+
+    Args:
+        generation: ``g1`` or ``g2`` (``g0`` is refused: jamesd does not drive it).
+        pc_address: the PC's CAN address (RobotConfig.pc_address).
+        boards: the boards this codec accepts frames from; ``None`` accepts any source.
+        tables: the protocol tables (default: the packaged james_mc.toml).
+
+    Attributes:
+        gen: the generation's tables.
+        rejected: count of rejected frames per :class:`Reject` reason (index by the enum).
+        decoded: count of frames decoded.
+    """
+
+    def __init__(self, generation: str = "g1", pc_address: int = 0, boards: Collection[int] | None = None,
+                 tables: ProtocolTables | None = None) -> None:
+        self.tables = tables or load_tables()
+        self.gen: GenerationTables = self.tables.generation(generation)
+        if not self.gen.supported:
+            raise ValueError(f"firmware generation {generation} ({self.gen.firmware}) is not supported")
+        if not 0 <= pc_address <= 15:
+            raise ValueError(f"pc_address must be 0..15, not {pc_address}")
+        self.generation = generation
+        self.pc_address = pc_address
+        self._boards: frozenset[int] | None = None if boards is None else frozenset(boards)
+        self.rejected: list[int] = [0] * len(Reject)
+        self.decoded = 0
+        t = self.tables
+        self._axis_bit = t.axis_bit
+        self._code_mask = t.code_mask
+        self._class_poll = t.classes["POLLING_MOTORCONTROL"]
+        self._class_periodic = t.classes["PERIODIC_MOTORCONTROL"]
+        self._class_boot = t.classes["BOOTLOADER"]
+        self._pos_move = self.gen.command("POSITION_MOVE")
+        self._vel_move = self.gen.command("VELOCITY_MOVE")
+        # the per-tick fast paths pack (i32 position, i16 speed) and (i16 velocity, i16 acceleration)
+        if self._pos_move.request.types != ("i32", "i16") or self._vel_move.request.types != ("i16", "i16"):
+            raise ValueError("the tables' POSITION_MOVE/VELOCITY_MOVE layouts differ from the codec's fast path")
+        self._s_pos = self._pos_move.request.struct
+        self._s_vel = self._vel_move.request.struct
+        # requests/replies by code: list of 128 for O(1) lookup without hashing
+        self._by_code: list[CommandSpec | None] = [None] * (self._code_mask + 1)
+        for spec in self.gen.commands.values():
+            self._by_code[spec.code] = spec
+        # broadcast decoders by type: (length or -1 for variable, struct, constructor kind)
+        self._bcast: list[tuple[int, struct.Struct, str] | None] = [None] * 16
+        for b in self.gen.broadcasts.values():
+            self._bcast[b.type] = (-1 if b.variable_length else b.length, b.payload.struct, b.name)
+        self._discovery = {t.generation(g).discovery_reply_length: (g, t.generation(g).discovery_reply)
+                           for g in ("g0", "g1")}
+
+    # ---------------------------------------------------------------------------------------------------------
+    # counters
+
+    def rejections(self) -> dict[str, int]:
+        """Non-zero rejection counts by reason name."""
+        return {r.name: self.rejected[r] for r in Reject if self.rejected[r]}
+
+    def _reject(self, reason: Reject, msg: can.Message) -> Rejected:
+        self.rejected[reason] += 1
+        return Rejected(reason, msg.arbitration_id, bytes(msg.data))
+
+    # ---------------------------------------------------------------------------------------------------------
+    # encoding
+
+    def command_id(self, board: int) -> int:
+        """Identifier of a polling command to ``board``: class 0, source = PC, destination = board."""
+        return (self._class_poll << 8) | (self.pc_address << 4) | (board & 0xF)
+
+    def encode(self, name: str, board: int, channel: int = 0, *values: int) -> can.Message:
+        """A polling command frame; checks the board, channel and every value against the tables.
+
+        Raises:
+            KeyError: this generation has no command ``name``.
+            ValueError: a wrong board, channel, number of values or a value out of its wire range.
+        """
+        spec = self.gen.command(name)
+        self._check_target(board, channel)
+        data0 = spec.code | (self._axis_bit if channel else 0)
+        return self._message(self.command_id(board), bytes([data0]) + self._pack(spec.request, name, values))
+
+    def position_move(self, board: int, channel: int, ticks: float, speed: int) -> can.Message:
+        """POSITION_MOVE to ``ticks`` (rounded, int32-saturated) at ``speed`` (wire units, int16-saturated, >= 1)."""
+        data = bytearray(7)
+        data[0] = self._pos_move.code | (self._axis_bit if channel else 0)
+        self._s_pos.pack_into(data, 1, saturate(ticks, I32_MIN, I32_MAX), max(1, min(I16_MAX, speed)))
+        return can.Message(arbitration_id=self.command_id(board), data=data, is_extended_id=False)
+
+    def velocity_move(self, board: int, channel: int, velocity: int, accel: int) -> can.Message:
+        """VELOCITY_MOVE with ``velocity`` and ``accel`` in wire units (int16-saturated; accel at least 1)."""
+        data = bytearray(5)
+        data[0] = self._vel_move.code | (self._axis_bit if channel else 0)
+        v = I16_MAX if velocity > I16_MAX else (I16_MIN if velocity < I16_MIN else velocity)
+        self._s_vel.pack_into(data, 1, v, max(1, min(I16_MAX, accel)))
+        return can.Message(arbitration_id=self.command_id(board), data=data, is_extended_id=False)
+
+    def discovery(self, board: int) -> can.Message:
+        """Bootloader discovery (class 7, data [0xFF]) to ``board`` (15 = every board on the bus).
+
+        On G1 and G2 it disables the board's PWM (and on G2 its broadcasts): send it only before enabling.
+        """
+        if not 1 <= board <= 15:
+            raise ValueError(f"board must be 1..15, not {board}")
+        aid = (self._class_boot << 8) | (self.pc_address << 4) | board
+        return self._message(aid, bytes([self.tables.bootloader["discovery"]]))
+
+    def encode_reply(self, name: str, board: int, channel: int = 0, *values: int) -> can.Message:
+        """A board's reply to ``name`` (for emulators and tests): id = board -> PC, data[0] echoed."""
+        spec = self.gen.command(name)
+        if spec.reply is None:
+            raise ValueError(f"{name} has no reply")
+        self._check_target(board, channel)
+        data0 = spec.code | (self._axis_bit if channel else 0)
+        aid = (self._class_poll << 8) | (board << 4) | self.pc_address
+        return self._message(aid, bytes([data0]) + self._pack(spec.reply, name, values))
+
+    def encode_broadcast(self, name: str, board: int, *values: int) -> can.Message:
+        """A periodic broadcast of ``board`` (for emulators and tests); variable types take one ``bytes``."""
+        b = self.gen.broadcast(name)
+        self._check_target(board, 0)
+        aid = (self._class_periodic << 8) | (board << 4) | b.type
+        if b.variable_length:
+            if len(values) != 1 or not isinstance(values[0], bytes | bytearray) or len(values[0]) > 8:
+                raise ValueError(f"{name}: expects one bytes value of at most 8 bytes")
+            return self._message(aid, bytes(values[0]))
+        return self._message(aid, self._pack(b.payload, name, values))
+
+    def _check_target(self, board: int, channel: int) -> None:
+        if not 1 <= board <= self.gen.max_board_address or board == self.pc_address:
+            raise ValueError(f"board must be 1..{self.gen.max_board_address} and not the PC address, not {board}")
+        if channel not in (0, 1):
+            raise ValueError(f"channel must be 0 or 1, not {channel}")
+
+    @staticmethod
+    def _pack(layout: Layout, name: str, values: tuple[int, ...]) -> bytes:
+        if len(values) != len(layout.fields):
+            raise ValueError(f"{name}: expects {len(layout.fields)} values {layout.fields}, got {len(values)}")
+        for f, v, (lo, hi) in zip(layout.fields, values, layout.bounds, strict=True):
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"{name}.{f}: {v!r} is not an integer in [{lo}, {hi}]")
+        return layout.pack(*values)
+
+    @staticmethod
+    def _message(aid: int, data: bytes) -> can.Message:
+        return can.Message(arbitration_id=aid, data=data, is_extended_id=False)
+
+    # ---------------------------------------------------------------------------------------------------------
+    # decoding
+
+    def decode(self, msg: can.Message) -> Decoded:
+        """Decode one frame; never raises (invalid or foreign frames give a counted :class:`Rejected`)."""
+        if msg.is_extended_id:
+            return self._reject(Reject.EXTENDED_ID, msg)
+        if msg.is_remote_frame or msg.is_error_frame:
+            return self._reject(Reject.NOT_DATA, msg)
+        aid = msg.arbitration_id
+        cls = (aid >> 8) & 0x7
+        src = (aid >> 4) & 0xF
+        low = aid & 0xF
+        data = msg.data
+        if cls == self._class_periodic:
+            return self._decode_broadcast(msg, src, low, data)
+        if cls == self._class_poll:
+            return self._decode_polling(msg, src, low, data)
+        if cls == self._class_boot:
+            return self._decode_bootloader(msg, src, low, data)
+        return self._reject(Reject.FOREIGN_CLASS, msg)
+
+    def _decode_broadcast(self, msg: can.Message, board: int, btype: int,
+                          data: bytearray) -> Broadcast | Rejected:
+        if self._boards is not None and board not in self._boards:
+            return self._reject(Reject.FOREIGN_SOURCE, msg)
+        entry = self._bcast[btype]
+        if entry is None:
+            return self._reject(Reject.UNKNOWN_TYPE, msg)
+        length, st, name = entry
+        n = len(data)
+        if length < 0:
+            if n > 8:
+                return self._reject(Reject.WRONG_LENGTH, msg)
+            self.decoded += 1
+            return RawBroadcast(board, name, bytes(data))
+        if n != length:
+            return self._reject(Reject.WRONG_LENGTH, msg)
+        v = st.unpack(data)
+        self.decoded += 1
+        if name == "POSITION":
+            return PositionBroadcast(board, v[0], v[1])
+        if name == "VELOCITY":
+            return VelocityBroadcast(board, v[0], v[1], v[2], v[3])
+        if name == "PID_VAL":
+            return PidBroadcast(board, v[0], v[1])
+        if name == "STATUS":
+            if len(v) == 8:  # G2: fault0 mode0 fault1 mode1 can board tx rx
+                return StatusBroadcast(board, v[0], v[2], v[4], v[5], v[1], v[3], v[6], v[7])
+            return StatusBroadcast(board, v[0], v[2], v[4], v[5])
+        if name == "CURRENT":
+            return CurrentBroadcast(board, v[0], v[1], v[2], v[3])
+        return PidErrorBroadcast(board, v[0], v[1], v[2], v[3])
+
+    def _decode_polling(self, msg: can.Message, src: int, dst: int, data: bytearray) -> Command | Reply | Rejected:
+        if not data:
+            return self._reject(Reject.EMPTY, msg)
+        d0 = data[0]
+        spec = self._by_code[d0 & self._code_mask]
+        if spec is None:
+            return self._reject(Reject.UNKNOWN_CODE, msg)
+        channel = 1 if d0 & self._axis_bit else 0
+        if dst == self.pc_address and src != self.pc_address:
+            if self._boards is not None and src not in self._boards:
+                return self._reject(Reject.FOREIGN_SOURCE, msg)
+            layout = spec.reply
+            if layout is None:
+                return self._reject(Reject.UNEXPECTED_REPLY, msg)
+            if len(data) != 1 + layout.size:
+                return self._reject(Reject.WRONG_LENGTH, msg)
+            self.decoded += 1
+            return Reply(src, channel, spec.name, d0, layout.struct.unpack_from(data, 1), layout.fields)
+        if src == self.pc_address and dst != self.pc_address:
+            layout = spec.request
+            if len(data) != 1 + layout.size:
+                return self._reject(Reject.WRONG_LENGTH, msg)
+            self.decoded += 1
+            return Command(dst, channel, spec.name, layout.struct.unpack_from(data, 1), layout.fields)
+        return self._reject(Reject.NOT_ADDRESSED, msg)
+
+    def _decode_bootloader(self, msg: can.Message, src: int, dst: int,
+                           data: bytearray) -> DiscoveryReply | BootloaderReply | BootloaderRequest | Rejected:
+        if not data:
+            return self._reject(Reject.EMPTY, msg)
+        if src == self.pc_address and dst != self.pc_address:
+            self.decoded += 1
+            return BootloaderRequest(src, dst, data[0], bytes(data))
+        if dst != self.pc_address:
+            return self._reject(Reject.NOT_ADDRESSED, msg)
+        if self._boards is not None and src not in self._boards:
+            return self._reject(Reject.FOREIGN_SOURCE, msg)
+        if data[0] == self.tables.bootloader["discovery"]:
+            entry = self._discovery.get(len(data))
+            if entry is None:
+                return self._reject(Reject.WRONG_LENGTH, msg)
+            gen, layout = entry
+            v = layout.struct.unpack_from(data, 1)
+            self.decoded += 1
+            if gen == "g0":
+                return DiscoveryReply(src, "g0", 0, (v[1] << 8) | v[2], 0)
+            return DiscoveryReply(src, gen, v[0], (v[1] << 8) | v[2], v[3])
+        self.decoded += 1
+        return BootloaderReply(src, data[0], bytes(data))
