@@ -61,9 +61,13 @@ SHOULDER_BASE = LinkInertia(0.20, (0.0, 0.0, 0.0), _sphere(0.20, 0.035))
 SHOULDER_LINK = LinkInertia(0.10, (L1 / 2.0, 0.0, 0.0), _cylinder(0.10, 0.02, L1, axis=0))
 UPPER_ARM = LinkInertia(0.60, (0.0, 0.0, -L2 / 2.0), _cylinder(0.60, 0.03, L2, axis=2))
 FOREARM = LinkInertia(0.45, (0.0, 0.0, -L3 / 2.0), _cylinder(0.45, 0.025, L3, axis=2))  # hand mass lumped in
-# The two frames that only exist to express the rolling shoulder (after q0, after its second half) get a token
-# mass: MuJoCo needs a positive mass on a body that carries a joint; 1 g is below any physical effect here.
-VIRTUAL = LinkInertia(0.001, (0.0, 0.0, 0.0), _sphere(0.001, 0.005))
+# The frame between q0 and its first half turns with the full q0 about y, coaxial with the half: it carries the
+# q0 drive's reflected rotor inertia (≈ 1 g·cm² rotor × (100:1)² ≈ 0.01 kg·m² about y; a thin disk, so x/z get
+# half), which URDF cannot state as armature. It must not be tiny: MuJoCo softens the mimic equality by the
+# inverse inertia of that coaxial mode (1 g gives >100° of violation under gravity, 0.01 kg·m² ≈ 2° with MuJoCo's
+# default solref/solimp; docs/model.md). The frame after the second half is the q2 bearing housing (20 g).
+Q0_DRIVE = LinkInertia(0.05, (0.0, 0.0, 0.0), (0.005, 0.01, 0.005))
+SHOULDER_OUT = LinkInertia(0.02, (0.0, 0.0, 0.0), _sphere(0.02, 0.02))
 
 # Joint dynamics (per model joint q0..q3): viscous damping (N·m·s/rad) and dry friction (N·m) of the tendon and
 # belt transmission seen at the joint; effort (N·m) and velocity (rad/s) limits. 1.7 rad/s ≈ 97.6 °/s is the
@@ -160,7 +164,7 @@ def james_arm_urdf(robot: RobotConfig | None = None) -> str:
         # θ2 = board j0 about y, full angle (the primary of the rolling shoulder).
         _joint(j0.name, "shoulder_base", "shoulder_q0_frame", zero, (0.0, o0, 0.0), (0.0, s0, 0.0),
                *_limits_rad(j0), EFFORT[0], VELOCITY, DAMPING[0], FRICTION[0]),
-        _link("shoulder_q0_frame", VIRTUAL),
+        _link("shoulder_q0_frame", Q0_DRIVE),
         # Back by half of θ2 (and the π/4 of the closed form): the shoulder link sits at π/4 + θ2/2.
         _joint(HALF_A, "shoulder_q0_frame", "shoulder_link", zero, (0.0, quarter - o0 / 2.0, 0.0), (0.0, s0, 0.0),
                *_limits_rad(j0, -0.5), EFFORT[0], VELOCITY / 2.0, 0.0, 0.0, mimic=(j0.name, -0.5)),
@@ -170,7 +174,7 @@ def james_arm_urdf(robot: RobotConfig | None = None) -> str:
         _joint(HALF_B, "shoulder_link", "shoulder_out", (L1, 0.0, 0.0), (0.0, o0 / 2.0 - quarter, 0.0),
                (0.0, s0, 0.0), *_limits_rad(j0, 0.5), EFFORT[0], VELOCITY / 2.0, 0.0, 0.0,
                mimic=(j0.name, 0.5)),
-        _link("shoulder_out", VIRTUAL),
+        _link("shoulder_out", SHOULDER_OUT),
         # θ3 = board j2 about −z, the upper arm's long axis.
         _joint(j2.name, "shoulder_out", "upper_arm", zero, (0.0, 0.0, -o2), (0.0, 0.0, -s2),
                *_limits_rad(j2), EFFORT[2], VELOCITY, DAMPING[2], FRICTION[2]),

@@ -36,8 +36,8 @@
   <link name="shoulder_q0_frame">
     <inertial>
       <origin xyz="0.0 0.0 0.0" rpy="0 0 0"/>
-      <mass value="0.001"/>
-      <inertia ixx="1e-08" ixy="0" ixz="0" iyy="1e-08" iyz="0" izz="1e-08"/>
+      <mass value="0.05"/>
+      <inertia ixx="0.005" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.005"/>
     </inertial>
   </link>
   <joint name="q0_half_a" type="revolute">
@@ -72,8 +72,8 @@
   <link name="shoulder_out">
     <inertial>
       <origin xyz="0.0 0.0 0.0" rpy="0 0 0"/>
-      <mass value="0.001"/>
-      <inertia ixx="1e-08" ixy="0" ixz="0" iyy="1e-08" iyz="0" izz="1e-08"/>
+      <mass value="0.02"/>
+      <inertia ixx="3.2000000000000007e-06" ixy="0" ixz="0" iyy="3.2000000000000007e-06" iyz="0" izz="3.2000000000000007e-06"/>
     </inertial>
   </link>
   <joint name="q2" type="revolute">
