@@ -154,7 +154,8 @@ def encode_command(cmd: str) -> bytes:
 STATE_FIELDS: dict[str, str] = {
     "t": "float: seconds since the loop started",
     "tick": "int: loop tick index (deadline count, skipped periods included)",
-    "mode": "str: lifecycle state (unconfigured, inactive, active, holding, fault, finalized)",
+    "mode": "str: lifecycle state (unconfigured, inactive, active, fault, finalized)",
+    "held": "bool: an operator hold is in force (targets ignored until resume)",
     "q": "[4] float: measured joint angles, model convention, deg",
     "qd": "[4] float: measured joint velocities, deg/s",
     "qd_cmd": "[4] float: commanded joint velocities after safety, deg/s",
@@ -187,7 +188,7 @@ class StateEncoder:
 
     def __init__(self) -> None:
         self.msg: dict[str, Any] = {
-            "t": 0.0, "tick": 0, "mode": "unconfigured",
+            "t": 0.0, "tick": 0, "mode": "unconfigured", "held": False,
             "q": [0.0] * 4, "qd": [0.0] * 4, "qd_cmd": [0.0] * 4,
             "x": [0.0] * 3, "x_ref": [0.0] * 3, "xd_ref": [0.0] * 3,
             "target": None, "err": None, "late_us": 0.0, "overruns": 0, "skipped": 0, "rejected": 0,

@@ -1,0 +1,122 @@
+"""``jamesd``: the control daemon's command line.
+
+    jamesd --can can0                       # on the robot (SocketCAN)
+    jamesd --virtual                        # against the in-process emulator (no hardware)
+    jamesd --can-interface pcan --can-channel PCAN_USBBUS1 --config /etc/jamesd/config.toml
+
+Every flag overrides the matching key of ``--config FILE`` (TOML; ``jamesd --print-config`` shows every key with
+its value). Exit status: 0 clean stop, 1 start-up error (the message names what failed), 2 bad command line or
+configuration, 3 stopped on a fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+
+from jamesd import __version__
+from jamesd.config import Config, ConfigError, load, validate
+from jamesd.recorder import config_to_toml
+
+EXIT_USAGE = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``jamesd``."""
+    ap = argparse.ArgumentParser(
+        prog="jamesd", description="Real-time control daemon for the left arm of IIT's humanoid robot James.",
+        epilog="Exit status: 0 clean stop, 1 start-up error, 2 usage/configuration error, 3 stopped on a fault.")
+    hw = ap.add_mutually_exclusive_group()
+    hw.add_argument("--can", metavar="IFACE", help="SocketCAN interface (e.g. can0) at 1 Mbit/s")
+    hw.add_argument("--can-interface", metavar="NAME",
+                    help="any python-can interface (pcan, kvaser, slcan, udp_multicast, virtual, ...)")
+    hw.add_argument("--virtual", action="store_true",
+                    help="in-process emulator of the boards and the arm on a python-can virtual bus")
+    ap.add_argument("--can-channel", metavar="CH", help="python-can channel (with --can-interface)")
+    ap.add_argument("--firmware", choices=("g1", "g2"), default="g1",
+                    help="firmware generation of the emulated boards with --virtual (default g1)")
+    ap.add_argument("--config", metavar="FILE", help="TOML configuration (unknown or invalid keys are rejected)")
+    ap.add_argument("--print-config", action="store_true",
+                    help="print the resolved configuration as TOML and exit")
+    ap.add_argument("--period-ms", type=float, metavar="MS", help="control period, 5..20 ms (default 10)")
+    ap.add_argument("--weights", metavar="FILE", help="planner weights (.npz; default: the packaged reach_rh.npz)")
+    ap.add_argument("--duration", type=float, metavar="S", help="stop cleanly after S seconds")
+    ap.add_argument("--record", metavar="DIR", help="record the CAN log, the state stream, config and weights hash")
+    ap.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
+                    help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+    ap.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
+                    help="Zenoh endpoint to connect to, e.g. a router (repeatable)")
+    ap.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file (routers, TLS, ACL)")
+    ap.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO / mlockall / gc.freeze")
+    ap.add_argument("--no-status", action="store_true", help="no once-a-second status line on stdout")
+    ap.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                    help="log level on stderr (default info)")
+    ap.add_argument("--version", action="version", version=f"jamesd {__version__}")
+    return ap
+
+
+def resolve_config(args: argparse.Namespace) -> Config:
+    """The configuration file (or the defaults) with the command-line overrides applied, validated."""
+    cfg = load(args.config)
+    can_cfg = cfg.can
+    if args.can:
+        can_cfg = dataclasses.replace(can_cfg, interface="socketcan", channel=args.can)
+    elif args.can_interface:
+        can_cfg = dataclasses.replace(can_cfg, interface=args.can_interface,
+                                      channel=args.can_channel if args.can_channel is not None else can_cfg.channel)
+    elif args.can_channel is not None:
+        can_cfg = dataclasses.replace(can_cfg, channel=args.can_channel)
+    loop = cfg.loop
+    if args.period_ms is not None:
+        loop = dataclasses.replace(loop, period_ms=args.period_ms)
+    if args.no_rt:
+        loop = dataclasses.replace(loop, realtime=False)
+    if args.no_status:
+        loop = dataclasses.replace(loop, status_interval_s=0.0)
+    planner = cfg.planner
+    if args.weights:
+        planner = dataclasses.replace(planner, weights=str(Path(args.weights).resolve()))
+    zc = cfg.zenoh
+    if args.zenoh_config:
+        zc = dataclasses.replace(zc, config_file=args.zenoh_config, listen=())
+    if args.zenoh_listen:
+        zc = dataclasses.replace(zc, listen=tuple(args.zenoh_listen))
+    if args.zenoh_connect:
+        zc = dataclasses.replace(zc, connect=tuple(args.zenoh_connect))
+    return validate(dataclasses.replace(cfg, can=can_cfg, loop=loop, planner=planner, zenoh=zc))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``jamesd`` console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.can_channel is not None and (args.can or args.virtual):
+        ap.error("--can-channel goes with --can-interface (use --can IFACE for SocketCAN)")
+    if args.duration is not None and not args.duration > 0:
+        ap.error("--duration must be > 0 seconds")
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = resolve_config(args)
+    except ConfigError as exc:
+        print(f"jamesd: configuration error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.print_config:
+        sys.stdout.write(config_to_toml(cfg))
+        return 0
+
+    from jamesd.daemon import RunOptions, run
+
+    opts = RunOptions(virtual=args.virtual, emulator_firmware=args.firmware, duration_s=args.duration,
+                      record_dir=Path(args.record) if args.record else None,
+                      status_out=None if cfg.loop.status_interval_s <= 0 else sys.stdout,
+                      argv=tuple(["jamesd", *argv]))
+    return run(cfg, opts)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

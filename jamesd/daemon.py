@@ -1,0 +1,541 @@
+"""The composition root: jamesd's lifecycle and the tick.
+
+Lifecycle (ros2_control style)::
+
+    unconfigured --configure()--> inactive --activate()--> active --(fault)--> fault
+                                                             |                   |
+                                                             +--shutdown()--> finalized
+
+* **configure** (unconfigured → inactive): weights loaded and validated against the loop period, kinematics
+  built and checked against the closed form, CLIK/safety/planner built, the bus opened (in ``--virtual`` the
+  emulator is put on the other end of a python-can ``virtual`` bus), every board fingerprinted and configured,
+  Zenoh session opened. Any failure is a :class:`StartupError` naming what failed (e.g. the board that did not
+  answer); the process exits non-zero.
+* **activate** (inactive → active): motors enabled holding their position; the arm holds until a target arrives.
+* **active**: the fixed-rate tick (read → plan → CLIK+safety → write → publish).
+* **fault**: lost feedback from a board for more than ``safety.feedback_timeout_periods`` broadcast periods, a
+  board fault bit, or a non-finite value anywhere → the boards are stopped at once, the fault is published and
+  logged, and the daemon exits with status 3 (systemd does not restart it: an operator looks first).
+* **finalized**: after SIGTERM/SIGINT, ``{"cmd": "stop"}`` or ``--duration``: the arm is stopped within one
+  period, the boards idled and disabled, exit status 0.
+
+In ``--virtual`` the emulator is co-simulated from this loop: each tick advances it by the elapsed periods
+against the real clock (no emulator thread competes for the GIL while the loop runs).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from jamesd import __version__
+from jamesd.config import Config
+from jamesd.loop import LoopStats, RateClock, setup_realtime
+from jamesd.messages import StateEncoder
+from jamesd.recorder import Recorder, sha256_file
+from jamesd.sdnotify import Notifier
+
+log = logging.getLogger("jamesd")
+
+EXIT_OK = 0
+EXIT_STARTUP = 1
+EXIT_FAULT = 3
+
+BROADCAST_PERIOD_S = 0.005
+"""The boards' broadcast period (5 ms: one frame of each enabled type per 5 × 1 ms slots, facts §4)."""
+
+
+class Mode(enum.StrEnum):
+    """Lifecycle states (the ``mode`` field of the state message)."""
+
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FAULT = "fault"
+    FINALIZED = "finalized"
+
+
+class StartupError(RuntimeError):
+    """jamesd could not be configured or activated; the message says what (and which board) failed."""
+
+
+@dataclass
+class RunOptions:
+    """How this run is wired (from the command line), beyond the configuration.
+
+    Attributes:
+        virtual: run against the in-process emulator on a python-can virtual bus.
+        emulator_firmware: the emulated boards' firmware generation (``g1`` or ``g2``) in ``--virtual``.
+        duration_s: stop cleanly after this many seconds of loop (None = until signalled).
+        record_dir: write a recording there (see :mod:`jamesd.recorder`).
+        status_out: where the once-a-second status line goes (None = nowhere).
+        argv: the command line, for the recording.
+        fault_linger_s: after a fault, keep publishing the fault state this long before exiting (s).
+    """
+
+    virtual: bool = False
+    emulator_firmware: str = "g1"
+    duration_s: float | None = None
+    record_dir: Path | None = None
+    status_out: TextIO | None = None
+    argv: tuple[str, ...] = ()
+    fault_linger_s: float = 0.5
+    virtual_channel: str = field(default_factory=lambda: f"jamesd-virtual-{os.getpid()}")
+
+
+def _fmt3(v: Any) -> str:
+    if v is None:
+        return "none"
+    return "({:+.3f},{:+.3f},{:+.3f})".format(*v)
+
+
+class Daemon:
+    """jamesd: one instance per process. ``run()`` goes through the whole lifecycle and returns the exit status."""
+
+    def __init__(self, cfg: Config, opts: RunOptions | None = None,
+                 notifier: Notifier | None = None) -> None:
+        self.cfg = cfg
+        self.opts = opts or RunOptions()
+        self.mode = Mode.UNCONFIGURED
+        self.period_s = cfg.loop.period_ms * 1e-3
+        self.notifier = notifier or Notifier()
+        self.faults: list[str] = []
+        self.exit_status = EXIT_OK
+        self._stop_reason: str | None = None
+        self._held = False
+        self._following = False  # a target is being followed (planner running)
+        self._closers: list[Callable[[], None]] = []
+        self.recorder: Recorder | None = None
+        self.emulator: Any = None
+        self.driver: Any = None
+        self.zio: Any = None
+        self.clock = RateClock(self.period_s, stats=LoopStats())
+
+    # ----------------------------------------------------------------------------------------------------------
+    # lifecycle
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to stop at its next tick (signal handlers, the stop command, --duration)."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+
+    def configure(self) -> None:
+        """unconfigured → inactive; raises StartupError with a message naming what failed."""
+        from jamesd.clik import CLIK
+        from jamesd.kinematics import ArmKinematics
+        from jamesd.planner import network
+        from jamesd.planner.rh import ReferencePlanner
+        from jamesd.safety import SafetyLayer
+
+        cfg = self.cfg
+        weights = Path(cfg.planner.weights) if cfg.planner.weights else network.DEFAULT_WEIGHTS
+        try:
+            self.net = network.load(weights, self.period_s)
+        except network.WeightsError as exc:
+            raise StartupError(f"planner weights: {exc}") from None
+        self.weights_path = weights
+        self.kin = ArmKinematics(cfg.robot)
+        self.q_min = np.asarray(self.kin.q_min, dtype=float)
+        self.q_max = np.asarray(self.kin.q_max, dtype=float)
+        self.clik = CLIK(cfg.clik, self.q_min, self.q_max)
+        self.safety = SafetyLayer(cfg.safety, self.q_min, self.q_max)
+        self.planner = ReferencePlanner(self.net, self.period_s, cfg.planner.resync_distance_m)
+        # the safety layer bounds the command over the longer of the period and the position look-ahead
+        self.safety_dt = max(self.period_s, cfg.can.lookahead_s)
+        self.feedback_timeout_s = cfg.safety.feedback_timeout_periods * BROADCAST_PERIOD_S
+
+        if self.opts.record_dir is not None:
+            self.recorder = Recorder(self.opts.record_dir, cfg, {
+                "argv": list(self.opts.argv), "version": __version__, "virtual": self.opts.virtual,
+                "period_ms": cfg.loop.period_ms, "weights": str(weights), "weights_sha256": sha256_file(weights),
+                "can": {"interface": "virtual" if self.opts.virtual else cfg.can.interface,
+                        "channel": self.opts.virtual_channel if self.opts.virtual else cfg.can.channel},
+            })
+        self._open_hardware()
+        self._open_zenoh()
+        self.mode = Mode.INACTIVE
+        log.info("configured: %s, period %.1f ms, weights %s", self._hw_desc, cfg.loop.period_ms, weights.name)
+
+    def _open_hardware(self) -> None:
+        from jamesd.can.boards import BoardDriver, BringUpError
+        from jamesd.can.bus import BusError, open_bus
+
+        cfg = self.cfg
+        rec = self.recorder.can_log_path if self.recorder else None
+        can_cfg = cfg.can
+        if self.opts.virtual:
+            import dataclasses
+
+            from jamesd.emulator import Emulator
+
+            can_cfg = dataclasses.replace(cfg.can, interface="virtual", channel=self.opts.virtual_channel)
+            import can
+            emu_bus = can.Bus(interface="virtual", channel=self.opts.virtual_channel, receive_own_messages=False)
+            self._closers.append(emu_bus.shutdown)
+            self.emulator = Emulator(cfg, emu_bus, firmware=self.opts.emulator_firmware)
+        try:
+            self.bus = open_bus(can_cfg, record=rec)
+        except BusError as exc:
+            raise StartupError(str(exc)) from None
+        self._closers.insert(0, self.bus.close)
+        self._hw_desc = (f"virtual bus {can_cfg.channel} (emulated {self.opts.emulator_firmware.upper()} boards)"
+                         if self.opts.virtual else f"CAN {can_cfg.interface}:{can_cfg.channel}")
+        self.driver = BoardDriver(cfg, self.bus)
+        try:
+            with self._emulator_running():
+                self.driver.bring_up()
+        except BringUpError as exc:
+            raise StartupError(str(exc)) from None
+
+    def _emulator_running(self) -> Any:
+        """During the blocking bring-up only: the emulator runs in real time in a thread (stopped before the loop)."""
+        daemon = self
+
+        class _Ctx:
+            def __enter__(self) -> None:
+                if daemon.emulator is None:
+                    return
+                self.stop = threading.Event()
+                self.thread = threading.Thread(target=daemon.emulator.run, args=(self.stop,), daemon=True,
+                                               name="emulator-bringup")
+                self.thread.start()
+
+            def __exit__(self, *exc: object) -> None:
+                if daemon.emulator is None:
+                    return
+                self.stop.set()
+                self.thread.join(2.0)
+
+        return _Ctx()
+
+    def _open_zenoh(self) -> None:
+        from jamesd.zenoh_io import ZenohIO, ZenohSetupError
+
+        try:
+            self.zio = ZenohIO(self.cfg.zenoh)
+        except ZenohSetupError as exc:
+            raise StartupError(str(exc)) from None
+
+    def activate(self) -> None:
+        """inactive → active: enable the motors holding their position, reset the planner and CLIK."""
+        with self._emulator_running():
+            self.driver.enable()
+            fb = self.driver.poll(time.monotonic())
+        self._q_hold = np.array(fb.q, dtype=float)
+        if not np.all(np.isfinite(self._q_hold)):
+            raise StartupError(f"non-finite joint angles after enabling the boards: {fb.q}")
+        x, _ = self.kin.fk_jac(self._q_hold)
+        self._x_hold = np.array(x, dtype=float)
+        self.planner.reset(self._x_hold)
+        self.clik.reset()
+        self.mode = Mode.ACTIVE
+        log.info("active: holding q = %s deg", np.round(np.degrees(self._q_hold), 2).tolist())
+
+    def run(self) -> int:
+        """The whole lifecycle; returns the process exit status (0 clean, 1 start-up error, 3 fault)."""
+        self._install_signals()
+        try:
+            try:
+                self.configure()
+                if self._stop_reason is None:
+                    self.activate()
+            except StartupError as exc:
+                log.error("start-up failed: %s", exc)
+                self.exit_status = EXIT_STARTUP
+                return self.exit_status
+            if self._stop_reason is None:
+                if self.cfg.loop.realtime:
+                    setup_realtime(self.cfg.loop.rt_priority)
+                self.notifier.ready(f"active, {self.cfg.loop.period_ms:g} ms, {self._hw_desc}")
+                self._loop()
+            return self.exit_status
+        finally:
+            self.shutdown()
+
+    def _install_signals(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def _on_signal(signum: int, _frame: object) -> None:
+            self.request_stop(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGTERM, _on_signal)
+        signal.signal(signal.SIGINT, _on_signal)
+
+    def shutdown(self) -> None:
+        """Stop the arm, idle and disable the boards, close everything → finalized (safe to call twice)."""
+        if self.mode == Mode.FINALIZED:
+            return
+        self.notifier.stopping()
+        if self.driver is not None:
+            try:
+                self.driver.stop()
+                self._advance_emulator(0.02)
+                self.driver.close()
+                self._advance_emulator(0.01)
+            except Exception:  # the bus may be gone (unplugged adapter): closing must still finish
+                log.exception("stopping the boards failed")
+        was_fault = self.mode == Mode.FAULT
+        self.mode = Mode.FINALIZED
+        if self.zio is not None:
+            self._publish_now()
+            self.zio.close()
+        for close in self._closers:
+            try:
+                close()
+            except Exception:
+                log.exception("closing failed")
+        if self.recorder is not None:
+            self.recorder.close(exit_status=self.exit_status, faults=self.faults, loop=self.loop_summary(),
+                                stop_reason=self._stop_reason, fault=was_fault)
+        log.info("finalized (%s)", self._stop_reason or ("fault" if was_fault else "done"))
+
+    def loop_summary(self) -> dict[str, Any]:
+        """Loop statistics for the recording and the final log line."""
+        st = self.clock.stats
+        return {"ticks": st.count, "overruns": st.overruns, "skipped": st.skipped,
+                "max_late_us": st.max_late_us, "percentiles_us": st.percentiles()}
+
+    def _advance_emulator(self, seconds: float) -> None:
+        if self.emulator is not None:
+            self.emulator.advance(seconds)
+
+    # ----------------------------------------------------------------------------------------------------------
+    # the loop
+    def _loop(self) -> None:
+        cfg = self.cfg
+        clock = self.clock
+        enc = StateEncoder()
+        self._enc = enc
+        decim = cfg.zenoh.state_decimation
+        status_every = round(cfg.loop.status_interval_s / self.period_s) if cfg.loop.status_interval_s > 0 else 0
+        wd_every = (max(1, round(self.notifier.watchdog_interval_s / self.period_s))
+                    if self.notifier.watchdog_interval_s > 0 else 0)
+        max_ticks = (math.ceil(self.opts.duration_s / self.period_s) if self.opts.duration_s is not None
+                     else None)
+        self._saturated = False
+        self._qd_cmd = np.zeros(4)
+        fault_deadline: float | None = None
+        n = 0
+        clock.start()
+        while True:
+            skipped = clock.wait()
+            self._tick(skipped, enc)
+            n += 1
+            packed = enc.pack()
+            if self.recorder is not None:
+                self.recorder.write_state(packed)
+            if n % decim == 0 or self.mode == Mode.FAULT:
+                self.zio.state.publish(packed)
+            clock.mark(4)
+            if status_every and n % status_every == 0:
+                self._status_line()
+            if wd_every and n % wd_every == 0 and self.mode == Mode.ACTIVE:
+                self.notifier.watchdog()
+            clock.end_tick()
+            if self.mode == Mode.FAULT:
+                if fault_deadline is None:
+                    fault_deadline = clock.time_s() + self.opts.fault_linger_s
+                elif clock.time_s() >= fault_deadline or self._stop_reason is not None:
+                    return
+            elif self._stop_reason is not None:
+                log.info("stopping: %s", self._stop_reason)
+                return
+            elif max_ticks is not None and clock.tick >= max_ticks:
+                self.request_stop(f"duration {self.opts.duration_s:g} s")
+                log.info("stopping: %s", self._stop_reason)
+                return
+
+    def _tick(self, skipped: int, enc: StateEncoder) -> None:
+        clock = self.clock
+        dt = self.period_s * (1 + skipped)
+        msg = enc.msg
+        # -- read
+        self._advance_emulator(dt)
+        now = clock.wake_ns * 1e-9
+        fb = self.driver.poll(now)
+        zt = self.zio.target
+        zt.poll()
+        cmd = self.zio.command.poll()
+        while cmd is not None:
+            self._on_command(cmd)
+            cmd = self.zio.command.poll()
+        clock.mark(0)
+        q = fb.q
+        if self.mode == Mode.FAULT:
+            self._fill_state(msg, fb, None, None, None)
+            for p in (1, 2, 3):
+                clock.mark(p)
+            return
+        fault = self._check_feedback(fb, now)
+        x = None
+        if fault is None:
+            x, J = self.kin.fk_jac(q)
+            if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])):
+                fault = "non-finite hand position"
+        if fault is not None:
+            self._enter_fault(fault)
+            self._fill_state(msg, fb, x, None, None)
+            for p in (1, 2, 3):
+                clock.mark(p)
+            return
+        # -- plan
+        follow = zt.valid and not self._held
+        if follow and not self._following:  # first target, or resume after a hold: start from the hand
+            self.planner.reset(x)
+            self.clik.reset()
+        self._following = follow  # a new target needs nothing more: the RH law re-plans toward it every step
+        if follow:
+            x_ref, xd_ref, _u = self.planner.step(zt.p, x)
+        else:
+            x_ref, xd_ref = self._x_hold, None
+        clock.mark(1)
+        # -- CLIK + safety
+        if follow:
+            qdot = self.clik.step(x_ref, xd_ref, x, J, q, dt, self._saturated)
+            res = self.safety.apply(q, qdot, self.safety_dt)
+            if res.fault is not None:
+                self._enter_fault(f"safety: {res.fault}")
+                self._fill_state(msg, fb, x, x_ref, xd_ref)
+                clock.mark(2)
+                clock.mark(3)
+                return
+            self._saturated = res.saturated
+            self._qd_cmd[:] = res.qdot
+        else:
+            self._saturated = False
+            self._qd_cmd[:] = 0.0
+        clock.mark(2)
+        # -- write
+        if follow:
+            self.driver.command(self._qd_cmd, q, now)
+        else:
+            self.driver.command(self._qd_cmd, self._q_hold, now)
+        clock.mark(3)
+        self._fill_state(msg, fb, x, x_ref, xd_ref)
+
+    def _check_feedback(self, fb: Any, now: float) -> str | None:
+        """The watchdogs on the feedback: staleness, fault bits, non-finite values. None when healthy."""
+        stale = fb.stale_boards(now, self.feedback_timeout_s)
+        if stale:
+            return "; ".join(f"board {b}: no feedback for {age * 1e3:.0f} ms" for b, age in stale)
+        if fb.faults:
+            return "; ".join(fb.faults)
+        for v in fb.q:
+            if not math.isfinite(v):
+                return f"non-finite joint angle {list(fb.q)}"
+        for v in fb.qd:
+            if not math.isfinite(v):
+                return f"non-finite joint velocity {list(fb.qd)}"
+        return None
+
+    def _enter_fault(self, reason: str) -> None:
+        """Stop the boards now, record the fault, switch to fault mode (the loop keeps publishing briefly)."""
+        self.faults.append(reason)
+        self.mode = Mode.FAULT
+        self.exit_status = EXIT_FAULT
+        self._qd_cmd[:] = 0.0
+        log.error("FAULT: %s — stopping the arm", reason)
+        try:
+            self.driver.stop()
+        except Exception:
+            log.exception("stopping the boards after the fault failed")
+        self.notifier.status(f"FAULT: {reason}")
+
+    def _on_command(self, cmd: str) -> None:
+        if cmd == "stop":
+            self.request_stop("stop command")
+        elif cmd == "hold" and not self._held:
+            self._held = True
+            self._q_hold = np.array(self.driver.last_q, dtype=float)
+            self._x_hold = np.array(self.kin.fk(self._q_hold), dtype=float)
+            log.info("hold: operator command")
+        elif cmd == "resume" and self._held:
+            self._held = False
+            log.info("resume: operator command")
+
+    def _fill_state(self, msg: dict[str, Any], fb: Any, x: Any, x_ref: Any, xd_ref: Any) -> None:
+        clock = self.clock
+        zt = self.zio.target
+        msg["t"] = clock.time_s()
+        msg["tick"] = clock.tick
+        msg["mode"] = self.mode.value
+        msg["held"] = self._held
+        deg = 180.0 / math.pi
+        q = fb.q
+        qd = fb.qd
+        c = self._qd_cmd
+        mq, mqd, mc = msg["q"], msg["qd"], msg["qd_cmd"]
+        for i in range(4):
+            mq[i] = q[i] * deg
+            mqd[i] = qd[i] * deg
+            mc[i] = float(c[i]) * deg
+        if x is not None:
+            msg["x"][:] = (float(x[0]), float(x[1]), float(x[2]))
+        if x_ref is not None:
+            msg["x_ref"][:] = (float(x_ref[0]), float(x_ref[1]), float(x_ref[2]))
+        if xd_ref is not None:
+            msg["xd_ref"][:] = (float(xd_ref[0]), float(xd_ref[1]), float(xd_ref[2]))
+        else:
+            msg["xd_ref"][:] = (0.0, 0.0, 0.0)
+        if zt.valid:
+            p = zt.p
+            msg["target"] = [float(p[0]), float(p[1]), float(p[2])]
+            if x is not None:
+                msg["err"] = math.sqrt((p[0] - x[0]) ** 2 + (p[1] - x[1]) ** 2 + (p[2] - x[2]) ** 2)
+            msg["target_seq"] = zt.seq
+        msg["late_us"] = clock.late_ns * 1e-3
+        st = clock.stats
+        msg["overruns"] = st.overruns
+        msg["skipped"] = st.skipped
+        msg["rejected"] = zt.rejected
+        msg["targets"] = zt.accepted
+        msg["saturated"] = self._saturated
+        msg["faults"] = self.faults
+
+    def _publish_now(self) -> None:
+        enc = getattr(self, "_enc", None)
+        if enc is None:
+            return
+        enc.msg["mode"] = self.mode.value
+        enc.msg["faults"] = self.faults
+        self.zio.state.publish(enc.pack())
+
+    def _status_line(self) -> None:
+        out = self.opts.status_out
+        msg = self._enc.msg
+        st = self.clock.stats
+        n = min(st.count, st.capacity, max(1, round(1.0 / self.period_s)))
+        i = st.count % st.capacity
+        recent = np.take(st.late_us, range(i - n, i), mode="wrap")
+        err = msg["err"]
+        line = (f"{msg['t']:7.1f}s {msg['mode']:<8}{' held' if self._held else ''} target {_fmt3(msg['target'])} "
+                f"hand {_fmt3(msg['x'])} err {'-' if err is None else f'{err * 1e3:.1f} mm'} "
+                f"late {np.median(recent):.0f}/{recent.max():.0f} us (median/max) overruns {st.overruns} "
+                f"rejected {msg['rejected']}")
+        if self.faults:
+            line += f" FAULT {self.faults[-1]}"
+        if out is not None:
+            print(line, file=out, flush=True)
+        self.notifier.status(line)
+
+
+def run(cfg: Config, opts: RunOptions) -> int:
+    """Build a :class:`Daemon` and run it; the process exit status."""
+    d = Daemon(cfg, opts)
+    status = d.run()
+    summary = d.loop_summary()
+    log.info("loop: %d ticks, %d overruns, %d periods skipped, max lateness %.0f us", summary["ticks"],
+             summary["overruns"], summary["skipped"], summary["max_late_us"])
+    return status
+
