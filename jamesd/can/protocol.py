@@ -124,11 +124,13 @@ class StatusBroadcast(NamedTuple):
 
 
 class PidBroadcast(NamedTuple):
-    """PID_VAL broadcast: PID output of both axes in PWM counts (±1333 = 100 % duty)."""
+    """PID_VAL broadcast: PID output of both axes in PWM counts (±1333 = 100 % duty); G2 adds duty cycles."""
 
     board: int
     pid0: int
     pid1: int
+    duty0: int | None = None
+    duty1: int | None = None
 
 
 class CurrentBroadcast(NamedTuple):
@@ -200,15 +202,20 @@ class BootloaderRequest(NamedTuple):
 class DiscoveryReply(NamedTuple):
     """The reply to bootloader discovery (0xFF): fingerprints the firmware generation.
 
-    ``generation`` is ``g0`` (4 bytes) or ``g1`` (5 bytes; G2 boards answer in the same layout);
-    ``version`` = hi << 8 | lo (e.g. 0x0112).
+    ``length`` is 4 for G0 (controllerRm1; ``board_type`` and ``build`` then read 0) and 5 for G1 and G2 (same
+    layout: GET_FIRMWARE_VERSION, G2 only, tells them apart); ``version`` = hi << 8 | lo (e.g. 0x0112).
     """
 
     board: int
-    generation: str
+    length: int
     board_type: int
     version: int
     build: int
+
+    @property
+    def is_g0(self) -> bool:
+        """True for the 4-byte reply of the G0 firmware (which jamesd refuses)."""
+        return self.length == 4
 
 
 class BootloaderReply(NamedTuple):
@@ -355,6 +362,15 @@ class Codec:
         aid = (self._class_boot << 8) | (self.pc_address << 4) | board
         return self._message(aid, bytes([self.tables.bootloader["discovery"]]))
 
+    def encode_discovery_reply(self, board: int, board_type: int, version: int, build: int,
+                               length: int = 5) -> can.Message:
+        """A board's discovery reply (for emulators and tests): 5 bytes (G1/G2) or 4 (G0, no type or build)."""
+        if length not in (4, 5):
+            raise ValueError(f"a discovery reply has 4 or 5 bytes, not {length}")
+        aid = (self._class_boot << 8) | (board << 4) | self.pc_address
+        head = [self.tables.bootloader["discovery"], board_type if length == 5 else 0, version >> 8, version & 0xFF]
+        return self._message(aid, bytes(head + ([build] if length == 5 else [])))
+
     def encode_reply(self, name: str, board: int, channel: int = 0, *values: int) -> can.Message:
         """A board's reply to ``name`` (for emulators and tests): id = board -> PC, data[0] echoed."""
         spec = self.gen.command(name)
@@ -400,10 +416,10 @@ class Codec:
 
     def decode(self, msg: can.Message) -> Decoded:
         """Decode one frame; never raises (invalid or foreign frames give a counted :class:`Rejected`)."""
-        if msg.is_extended_id:
-            return self._reject(Reject.EXTENDED_ID, msg)
         if msg.is_remote_frame or msg.is_error_frame:
             return self._reject(Reject.NOT_DATA, msg)
+        if msg.is_extended_id:
+            return self._reject(Reject.EXTENDED_ID, msg)
         aid = msg.arbitration_id
         cls = (aid >> 8) & 0x7
         src = (aid >> 4) & 0xF
@@ -440,7 +456,7 @@ class Codec:
         if name == "VELOCITY":
             return VelocityBroadcast(board, v[0], v[1], v[2], v[3])
         if name == "PID_VAL":
-            return PidBroadcast(board, v[0], v[1])
+            return PidBroadcast(board, v[0], v[1]) if len(v) == 2 else PidBroadcast(board, v[0], v[1], v[2], v[3])
         if name == "STATUS":
             if len(v) == 8:  # G2: fault0 mode0 fault1 mode1 can board tx rx
                 return StatusBroadcast(board, v[0], v[2], v[4], v[5], v[1], v[3], v[6], v[7])
@@ -494,7 +510,7 @@ class Codec:
             v = layout.struct.unpack_from(data, 1)
             self.decoded += 1
             if gen == "g0":
-                return DiscoveryReply(src, "g0", 0, (v[1] << 8) | v[2], 0)
-            return DiscoveryReply(src, gen, v[0], (v[1] << 8) | v[2], v[3])
+                return DiscoveryReply(src, 4, 0, (v[1] << 8) | v[2], 0)
+            return DiscoveryReply(src, len(data), v[0], (v[1] << 8) | v[2], v[3])
         self.decoded += 1
         return BootloaderReply(src, data[0], bytes(data))
