@@ -127,7 +127,7 @@ class RobotConfig:
     pc_address: int = 0
     firmware: str = "auto"
     vel_shift: int = 4
-    start_q_deg: tuple[float, ...] = (30.0, -20.0, -30.0, 60.0)
+    start_q_deg: tuple[float, ...] = (30.0, -20.0, -30.0, 80.0)  # sigma_min(J) = 0.126 m/rad, docs/model.md
 
     @property
     def q_min(self) -> tuple[float, ...]:
