@@ -176,7 +176,7 @@ class Daemon:
         if self.opts.virtual:
             import dataclasses
 
-            from jamesd.emulator import Emulator
+            from jamesd.emulator.emulator import Emulator
 
             can_cfg = dataclasses.replace(cfg.can, interface="virtual", channel=self.opts.virtual_channel)
             import can
