@@ -1,0 +1,307 @@
+"""The arm's physics for the emulator: MuJoCo on the project's URDF, driven by the boards' PWM, read by encoders.
+
+The URDF (``jamesd/model/james_arm.urdf``) is loaded as is (MuJoCo 4.0.1 turns its ``<mimic>`` tags into joint
+equality constraints, so the rolling shoulder's two halves follow q0), then :class:`mujoco.MjSpec` adds:
+
+* one DC-motor actuator per board joint (below), on the joint itself or, with ``elastic=True``, on a motor-side
+  rotor joint coupled to the link by a series spring-damper (the tendon);
+* the reflected rotor inertia ``J_m·N²`` as joint armature;
+* hard stops just beyond the firmware limits (``JointConfig.fw_min/fw_max``, mapped to model angles, plus
+  ``hard_stop_margin_deg``), replacing the URDF's Table I limits, which the boards and the daemon enforce;
+* 1 ms steps, the ``implicitfast`` integrator (motor back-EMF and joint damping integrated implicitly), gravity.
+
+Motor model (per joint, documented in docs/emulator.md). A PWM of ``pwm`` counts is the duty ``pwm/1333`` of the
+supply ``V_s``; the winding (resistance R, inductance neglected: L/R ≈ 0.1 ms < 1 ms step) carries
+``i = (duty·V_s − k_t·N·q̇)/R`` and the joint receives ``τ = η·N·k_t·i``: a fixed gain on the duty plus a viscous
+back-EMF term ``−η·N²·k_t²/R·q̇``, signed so that a positive PWM turns the joint towards increasing encoder
+ticks (``JointConfig.sign``). With the H-bridge off (pad disabled) the winding is open: no torque, no back-EMF.
+The gear ratio N of each joint follows from its encoder factor: the encoder sits on the motor, so
+``N = encoder[ticks/deg] · 360 / counts_per_rev``. Joint friction and damping come from the URDF.
+
+Encoders: ``ticks = floor(JointConfig.ticks(q_deg))`` of the link angle, or, with the tendon option, of the motor
+side (the rotor), which is where a motor encoder measures.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from jamesd.config import JointConfig, RobotConfig
+from jamesd.model import URDF_PATH
+
+PWM_MODULUS = 1333  # counts = 100 % duty (facts §3)
+
+
+@dataclass(frozen=True)
+class MotorModel:
+    """A small Maxon-class brushed DC motor with a planetary gear and a motor-side quadrature encoder.
+
+    Attributes:
+        supply_v: H-bridge supply (V).
+        resistance_ohm: terminal resistance R (Ω).
+        torque_constant: k_t (N·m/A), equal to the back-EMF constant (V·s/rad).
+        rotor_inertia: rotor inertia J_m (kg·m²).
+        efficiency: gear and transmission efficiency η (0..1].
+        counts_per_rev: encoder counts per motor revolution (512 lines × 4 edges).
+    """
+
+    supply_v: float = 12.0
+    resistance_ohm: float = 7.0
+    torque_constant: float = 0.0116
+    rotor_inertia: float = 9.0e-8
+    efficiency: float = 0.7
+    counts_per_rev: int = 2048
+
+    def gear_ratio(self, joint: JointConfig) -> float:
+        """Motor revolutions per joint revolution, from the joint's encoder factor (ticks per joint degree)."""
+        return joint.encoder * 360.0 / self.counts_per_rev
+
+    def duty_gain(self, joint: JointConfig) -> float:
+        """Joint torque per unit duty at standstill (N·m): η·N·k_t·V_s/R."""
+        n = self.gear_ratio(joint)
+        return self.efficiency * n * self.torque_constant * self.supply_v / self.resistance_ohm
+
+    def back_emf_damping(self, joint: JointConfig) -> float:
+        """Viscous joint torque per joint speed from the back-EMF with the bridge on (N·m·s/rad): η·N²·k_t²/R."""
+        n = self.gear_ratio(joint)
+        return self.efficiency * n * n * self.torque_constant ** 2 / self.resistance_ohm
+
+    def armature(self, joint: JointConfig) -> float:
+        """Rotor inertia reflected to the joint (kg·m²): J_m·N²."""
+        n = self.gear_ratio(joint)
+        return self.rotor_inertia * n * n
+
+
+@dataclass(frozen=True)
+class ArmOptions:
+    """Physics options.
+
+    Attributes:
+        timestep_s: MuJoCo step (s); one step per firmware cycle.
+        hard_stop_margin_deg: the hard stops sit this far beyond the firmware limits (deg).
+        elastic: model the tendon transmission as a series spring-damper between motor and link.
+        tendon_hz: natural frequency of each link on its tendon at the start posture (Hz) -> stiffness.
+        tendon_damping_ratio: damping ratio of that mode -> tendon damping.
+        constraint_timeconst_s: time constant of the mimic equalities and the hard stops (s, >= 2 steps).
+    """
+
+    timestep_s: float = 0.001
+    hard_stop_margin_deg: float = 2.0
+    elastic: bool = False
+    tendon_hz: float = 8.0
+    tendon_damping_ratio: float = 0.1
+    constraint_timeconst_s: float = 0.004
+
+
+class ArmPhysics:
+    """MuJoCo model + data of the arm, stepped 1 ms at a time by the emulator.
+
+    Args:
+        robot: the robot configuration (joints, mapping, start posture).
+        motor: the motor model (one for all joints; the gear ratio differs per joint).
+        options: physics options (elastic tendons, margins, step).
+        urdf_path: the URDF to load (default: the packaged one).
+        start_q_deg: start posture, model degrees (default ``robot.start_q_deg``).
+
+    Raises:
+        ValueError: the URDF lacks a configured joint or the start posture has the wrong length.
+    """
+
+    def __init__(self, robot: RobotConfig, motor: MotorModel | None = None, options: ArmOptions | None = None,
+                 urdf_path: str | Path | None = None, start_q_deg: tuple[float, ...] | None = None) -> None:
+        self.robot = robot
+        self.motor = motor or MotorModel()
+        self.options = options or ArmOptions()
+        self.joints = robot.joints
+        nj = len(self.joints)
+        start = tuple(start_q_deg) if start_q_deg is not None else tuple(robot.start_q_deg)
+        if len(start) != nj:
+            raise ValueError(f"start posture needs {nj} angles, got {len(start)}")
+        spec = mujoco.MjSpec.from_file(str(urdf_path or URDF_PATH))
+        self._configure(spec)
+        self.model = spec.compile()
+        m = self.model
+        self.data = mujoco.MjData(m)
+        names = [j.name for j in self.joints]
+        self._jid = [self._joint_id(n) for n in names]
+        self._qadr = [int(m.jnt_qposadr[j]) for j in self._jid]
+        self._vadr = [int(m.jnt_dofadr[j]) for j in self._jid]
+        # the shaft the motor turns and the encoder reads: the link joint, or its rotor with tendons
+        enc_names = [f"rotor_{n}" for n in names] if self.options.elastic else names
+        enc_jid = [self._joint_id(n) for n in enc_names]
+        self._enc_qadr = [int(m.jnt_qposadr[j]) for j in enc_jid]
+        self._enc_vadr = [int(m.jnt_dofadr[j]) for j in enc_jid]
+        # ticks = (sign*deg(q) + offset + zero) * encoder = a*q + b  (q in rad)
+        self._tick_a = [j.sign * math.degrees(1.0) * j.encoder for j in self.joints]
+        self._tick_b = [(j.offset + j.zero) * j.encoder for j in self.joints]
+        self._enc_terms = list(zip(self._tick_a, self._tick_b, self._enc_qadr, strict=True))
+        self._gain = [self.motor.duty_gain(j) for j in self.joints]
+        self._bemf = [self.motor.back_emf_damping(j) for j in self.joints]
+        # motor-shaft speed per joint speed, signed like the encoder (board = sign * model)
+        self._ratio = [j.sign * self.motor.gear_ratio(j) for j in self.joints]
+        self._bridge = [True] * nj
+        self._pwm = [0] * nj  # the PWM last applied (counts); ctrl is only written when it changes
+        self._ctrl = self.data.ctrl
+        self._qpos = self.data.qpos
+        self._qvel = self.data.qvel
+        self.reset(start)
+        if self.options.elastic:
+            self._tune_tendons()
+
+    # -- construction ----------------------------------------------------------------------------------------------
+
+    def _joint_id(self, name: str) -> int:
+        jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise ValueError(f"the URDF has no joint {name!r} (configured joints: "
+                             f"{', '.join(j.name for j in self.joints)})")
+        return jid
+
+    def _configure(self, spec: mujoco.MjSpec) -> None:
+        opt = self.options
+        spec.option.timestep = opt.timestep_s
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        tc = max(opt.constraint_timeconst_s, 2.0 * opt.timestep_s)
+        by_name = {j.name: j for j in spec.joints}
+        primaries = {j.name for j in self.joints}
+        for cfg in self.joints:
+            if cfg.name not in by_name:
+                raise ValueError(f"the URDF has no joint {cfg.name!r}")
+        for name, js in by_name.items():
+            if name not in primaries:
+                js.limited = mujoco.mjtLimited.mjLIMITED_FALSE  # mimic halves follow q0; its stop governs
+        for eq in spec.equalities:
+            eq.solref = [tc, 1.0]
+        margin = math.radians(opt.hard_stop_margin_deg)
+        for cfg in self.joints:
+            js = by_name[cfg.name]
+            lo, hi = sorted((math.radians(cfg.model_deg(cfg.fw_min)), math.radians(cfg.model_deg(cfg.fw_max))))
+            js.range = [lo - margin, hi + margin]
+            js.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+            js.solref_limit = [tc, 1.0]
+            shaft = js
+            if opt.elastic:
+                shaft = self._add_rotor(spec, js, cfg)
+            else:
+                js.armature = self.motor.armature(cfg)
+            act = spec.add_actuator()
+            act.name = f"motor_{cfg.name}"
+            act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+            act.target = shaft.name
+            act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+            act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+            act.gainprm[0] = cfg.sign * self.motor.duty_gain(cfg)  # +PWM turns towards +ticks
+            act.biasprm[2] = -self.motor.back_emf_damping(cfg)
+            act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+            act.ctrlrange = [-1.0, 1.0]
+
+    def _add_rotor(self, spec: mujoco.MjSpec, link_joint: mujoco.MjsJoint, cfg: JointConfig) -> mujoco.MjsJoint:
+        """A motor-side rotor on the link joint's axis, tied to the link by a fixed tendon (spring-damper)."""
+        link = link_joint.parent
+        parent = link.parent
+        rotor = parent.add_body()
+        rotor.name = f"rotor_body_{cfg.name}"
+        rotor.pos = link.pos
+        rotor.quat = link.quat
+        rotor.mass = 1e-4
+        rotor.inertia = [1e-8, 1e-8, 1e-8]
+        rotor.explicitinertial = True
+        rj = rotor.add_joint()
+        rj.name = f"rotor_{cfg.name}"
+        rj.type = mujoco.mjtJoint.mjJNT_HINGE
+        rj.pos = link_joint.pos
+        rj.axis = link_joint.axis
+        rj.armature = self.motor.armature(cfg)
+        rj.range = link_joint.range
+        rj.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+        rj.solref_limit = link_joint.solref_limit
+        tendon = spec.add_tendon()
+        tendon.name = f"tendon_{cfg.name}"
+        tendon.wrap_joint(rj.name, 1.0)
+        tendon.wrap_joint(link_joint.name, -1.0)
+        tendon.springlength = [0.0, 0.0]
+        return rj
+
+    def _tune_tendons(self) -> None:
+        """Tendon stiffness/damping from the link-side inertia at the start posture and the chosen mode."""
+        m, d = self.model, self.data
+        mujoco.mj_forward(m, d)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, full)
+        w = 2.0 * math.pi * self.options.tendon_hz
+        for cfg, vadr in zip(self.joints, self._vadr, strict=True):
+            tid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"tendon_{cfg.name}")
+            inertia = float(full[vadr, vadr])
+            k = inertia * w * w
+            m.tendon_stiffness[tid] = k
+            m.tendon_damping[tid] = 2.0 * self.options.tendon_damping_ratio * math.sqrt(k * inertia)
+
+    # -- state ----------------------------------------------------------------------------------------------------
+
+    def reset(self, q_deg: tuple[float, ...]) -> None:
+        """Put the arm (and rotors) at rest at a posture in model degrees; the mimic halves follow q0."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self._pwm = [0] * len(self.joints)
+        for cfg, adr, q in zip(self.joints, self._qadr, q_deg, strict=True):
+            d.qpos[adr] = math.radians(q)
+            if self.options.elastic:
+                d.qpos[self._enc_qadr[self.joints.index(cfg)]] = math.radians(q)
+        for e in range(m.neq):
+            if m.eq_type[e] == mujoco.mjtEq.mjEQ_JOINT:
+                j1, j2 = int(m.eq_obj1id[e]), int(m.eq_obj2id[e])
+                c = m.eq_data[e]
+                x = d.qpos[m.jnt_qposadr[j2]]
+                d.qpos[m.jnt_qposadr[j1]] = c[0] + c[1] * x + c[2] * x * x + c[3] * x ** 3 + c[4] * x ** 4
+        mujoco.mj_forward(m, d)
+
+    def set_drive(self, i: int, pwm: int, bridge: bool) -> None:
+        """Apply joint i's PWM (counts) for the next step; ``bridge`` False opens the winding (no back-EMF)."""
+        if bridge != self._bridge[i]:
+            self._bridge[i] = bridge
+            self.model.actuator_biasprm[i, 2] = -self._bemf[i] if bridge else 0.0
+        if not bridge:
+            pwm = 0
+        if pwm != self._pwm[i]:
+            self._pwm[i] = pwm
+            self._ctrl[i] = pwm / PWM_MODULUS
+
+    def step(self) -> None:
+        """Advance the physics by one step (1 ms)."""
+        mujoco.mj_step(self.model, self.data)
+
+    def encoder_ticks(self) -> list[int]:
+        """The encoder counters of the joints, in the board mapping (ticks, floor of the exact value)."""
+        q = self._qpos.tolist()
+        floor = math.floor
+        return [floor(a * q[adr] + b) for a, b, adr in self._enc_terms]
+
+    def motor_currents_ma(self) -> list[int]:
+        """Winding currents (mA) from the last applied duty and the motor-shaft speeds (0 with the bridge off)."""
+        out = []
+        mot = self.motor
+        for i, vadr in enumerate(self._enc_vadr):
+            if not self._bridge[i]:
+                out.append(0)
+                continue
+            volts = self._ctrl[i] * mot.supply_v - mot.torque_constant * self._ratio[i] * self._qvel[vadr]
+            out.append(round(1000.0 * volts / mot.resistance_ohm))
+        return out
+
+    def q_rad(self) -> np.ndarray:
+        """Link angles of the configured joints (rad, model convention), a new array."""
+        return np.array([self._qpos[a] for a in self._qadr])
+
+    def qd_rad_s(self) -> np.ndarray:
+        """Link velocities of the configured joints (rad/s), a new array."""
+        return np.array([self._qvel[a] for a in self._vadr])
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time of the physics (s)."""
+        return float(self.data.time)

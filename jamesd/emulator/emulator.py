@@ -1,0 +1,369 @@
+"""James's emulated arm on a CAN bus: the boards' firmware, the MuJoCo arm and fault injection, composed.
+
+:class:`Emulator` puts one :class:`~jamesd.emulator.firmware.BoardFirmware` per configured board address on any
+python-can bus, wires each board axis to its joint of :class:`~jamesd.emulator.arm.ArmPhysics`, and runs the
+1 kHz cycle: read CAN -> firmware (encoders, PID, PWM, broadcasts) -> 1 ms of physics -> frames out.
+
+Two ways to run it:
+
+* **co-simulation** (``jamesd --virtual``, tests): the caller owns the clock and calls :meth:`Emulator.advance`
+  (seconds of simulated time; the bus is drained once at the start of each call, then the cycles run back to
+  back). No thread, deterministic: the same frames in give the same frames out. Give the emulator its *own* bus
+  object on the shared channel (python-can ``virtual`` delivers a frame to every other bus object on it).
+* **real time** (``jamesd-emulator``): :meth:`Emulator.run` until a :class:`threading.Event` is set, one cycle
+  per millisecond against absolute deadlines; the wait between cycles is a blocking ``bus.recv`` with the
+  remaining time as timeout, so frames are taken in as they arrive and nothing spins.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from jamesd.config import Config, RobotConfig
+from jamesd.emulator.arm import ArmOptions, ArmPhysics, MotorModel
+from jamesd.emulator.faults import AXIS_FAULTS, BOARD_FAULTS, FaultConfig
+from jamesd.emulator.firmware import G1, GENERATIONS, BoardFirmware
+
+log = logging.getLogger(__name__)
+
+CYCLE_S = 0.001  # the boards' control period (s)
+_MAX_CATCH_UP_MS = 100  # real time: more lateness than this is skipped (and counted), not replayed
+
+
+@dataclass
+class EmulatorStats:
+    """Counters of the emulator's bus traffic and timing (all since construction).
+
+    Attributes:
+        cycles: 1 ms cycles run.
+        rx: frames read from the bus.
+        rx_ignored: frames no board accepts, remote/error/extended frames.
+        tx: frames sent on the bus.
+        tx_errors: sends the bus refused (python-can CanError).
+        dropped: frames lost by the drop fault (both directions).
+        corrupted: frames altered by the corrupt fault.
+        silenced: frames a silent board did not send.
+        late_cycles: real time only: cycles run after their deadline.
+        skipped_ms: real time only: milliseconds skipped after falling more than 100 ms behind.
+    """
+
+    cycles: int = 0
+    rx: int = 0
+    rx_ignored: int = 0
+    tx: int = 0
+    tx_errors: int = 0
+    dropped: int = 0
+    corrupted: int = 0
+    silenced: int = 0
+    late_cycles: int = 0
+    skipped_ms: int = 0
+
+
+class Emulator:
+    """The emulated boards and arm on a python-can bus.
+
+    Args:
+        config: the configuration (a :class:`~jamesd.config.Config` or just its ``robot`` part): board map,
+            encoder mapping, start posture.
+        bus: the python-can bus the boards sit on (their own bus object, see the module docstring).
+        firmware: board firmware generation, ``"g1"`` (default) or ``"g2"``.
+        faults: faults to inject: a :class:`FaultConfig`, its text form, or ``None``.
+        elastic: model the tendons (series spring-damper between motor and link).
+        start_q_deg: start posture, model degrees (default: the configuration's ``start_q_deg``).
+        motor: the motor model (default :class:`MotorModel`).
+        arm_options: further physics options (``elastic`` above overrides its field).
+        board_phases: broadcast slot phase (0..4) per board address (default 0 for all).
+        view: open MuJoCo's passive viewer in :meth:`run` when a display exists.
+
+    Raises:
+        ValueError: unknown firmware generation, or an inconsistent configuration.
+    """
+
+    def __init__(self, config: Config | RobotConfig | None, bus: can.BusABC, firmware: str = G1,
+                 faults: FaultConfig | str | None = None, elastic: bool = False, *,
+                 start_q_deg: tuple[float, ...] | None = None, motor: MotorModel | None = None,
+                 arm_options: ArmOptions | None = None, board_phases: dict[int, int] | None = None,
+                 view: bool = False) -> None:
+        if firmware not in GENERATIONS:
+            raise ValueError(f"firmware must be one of {', '.join(GENERATIONS)}, not {firmware!r}")
+        robot = config.robot if isinstance(config, Config) else (config or RobotConfig())
+        self.robot = robot
+        self.bus = bus
+        self.generation = firmware
+        self.faults = FaultConfig.parse(faults, tuple(j.name for j in robot.joints)) if isinstance(faults, str) \
+            else (faults or FaultConfig())
+        opts = arm_options or ArmOptions()
+        if elastic != opts.elastic:
+            opts = ArmOptions(**{**opts.__dict__, "elastic": elastic})
+        self.arm = ArmPhysics(robot, motor=motor, options=opts, start_q_deg=start_q_deg)
+        phases = board_phases or {}
+        self.boards: dict[int, BoardFirmware] = {
+            addr: BoardFirmware(addr, firmware, phase=phases.get(addr, 0),
+                                additional_info=f"jamesd emulator board {addr}")
+            for addr in robot.boards
+        }
+        # wiring: per board, the joint index of axis 0 and axis 1 (-1 = no joint on that channel)
+        self._wiring: list[tuple[BoardFirmware, int, int]] = []
+        for addr, board in self.boards.items():
+            j = [-1, -1]
+            for idx, jc in enumerate(robot.joints):
+                if jc.board == addr:
+                    j[jc.channel] = idx
+            self._wiring.append((board, j[0], j[1]))
+        ticks = self.arm.encoder_ticks()
+        for board, j0, j1 in self._wiring:
+            board.set_encoders(ticks[j0] if j0 >= 0 else 0, ticks[j1] if j1 >= 0 else 0)
+        self.stats = EmulatorStats()
+        self._ms = 0
+        self._debt_ms = 0.0
+        self._rng = random.Random(self.faults.seed)
+        self._delayed: deque[tuple[int, int, bytes]] = deque()
+        self._stuck: dict[int, int] = {}  # joint -> frozen ticks
+        self._silent: set[int] = set()
+        self._events = self._schedule()
+        self._faulty_tx = bool(self.faults.drop or self.faults.corrupt or self.faults.delay_ms)
+        self.view = view
+
+    # -- public API -----------------------------------------------------------------------------------------------
+
+    @property
+    def now_s(self) -> float:
+        """Simulated time (s): cycles run so far × 1 ms."""
+        return self._ms * CYCLE_S
+
+    def board(self, address: int) -> BoardFirmware:
+        """The emulated board at a CAN address (KeyError if none)."""
+        return self.boards[address]
+
+    def q_deg(self) -> list[float]:
+        """The arm's link angles, model degrees, in joint order."""
+        return [math.degrees(x) for x in self.arm.q_rad()]
+
+    def advance(self, seconds: float) -> int:
+        """Run the emulator for ``seconds`` of simulated time (co-simulation); returns the cycles run.
+
+        Fractions of a millisecond carry over to the next call, so repeated calls with the daemon's period
+        keep the emulator's clock exactly on the caller's. The bus is drained once, before the first cycle.
+        """
+        if not seconds >= 0.0:
+            raise ValueError(f"advance: seconds must be >= 0, not {seconds}")
+        self._debt_ms += seconds * 1000.0
+        n = int(self._debt_ms + 1e-9)
+        self._debt_ms -= n
+        self._drain()
+        for _ in range(n):
+            self._cycle()
+        return n
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Run in real time until ``stop`` is set (or ``duration_s`` of wall time has passed).
+
+        Cycles are due every 1 ms from the start (absolute deadlines, ``time.monotonic``); frames are received
+        while waiting. A cycle run late is counted; more than 100 ms behind, the backlog is skipped and counted.
+        """
+        viewer: Any = self._open_viewer() if self.view else None
+        period = CYCLE_S
+        t0 = time.monotonic()
+        end = t0 + duration_s if duration_s is not None else math.inf
+        k = 0
+        next_sync = t0
+        try:
+            while not stop.is_set():
+                deadline = t0 + k * period
+                now = time.monotonic()
+                if now >= end:
+                    break
+                if now < deadline:
+                    self._wait_receiving(deadline)
+                else:
+                    behind_ms = int((now - deadline) / period)
+                    if behind_ms > _MAX_CATCH_UP_MS:
+                        k += behind_ms
+                        self.stats.skipped_ms += behind_ms
+                        continue
+                    if behind_ms >= 1:
+                        self.stats.late_cycles += 1
+                self._drain()
+                self._cycle()
+                k += 1
+                if viewer is not None and now >= next_sync:
+                    if not viewer.is_running():
+                        break
+                    viewer.sync()
+                    next_sync = now + 1.0 / 60.0
+        finally:
+            if viewer is not None:
+                viewer.close()
+
+    # -- the cycle -------------------------------------------------------------------------------------------------
+
+    def _cycle(self) -> None:
+        ms = self._ms
+        events = self._events
+        while events and events[0][0] <= ms:
+            events.popleft()[1]()
+        arm = self.arm
+        ticks = arm.encoder_ticks()
+        if self._stuck:
+            for j, frozen in self._stuck.items():
+                ticks[j] = frozen
+        currents = None
+        send = self._send
+        for board, j0, j1 in self._wiring:
+            if board.mask & 0x08 and board.counter == 3:
+                if currents is None:
+                    currents = arm.motor_currents_ma()
+                a0, a1 = board.axes
+                a0.current = currents[j0] if j0 >= 0 else 0
+                a1.current = currents[j1] if j1 >= 0 else 0
+            frames = board.tick_1ms(ticks[j0] if j0 >= 0 else 0, ticks[j1] if j1 >= 0 else 0)
+            pwm = board.pwm
+            bridge = board.bridge
+            if j0 >= 0:
+                arm.set_drive(j0, pwm[0], bridge[0])
+            if j1 >= 0:
+                arm.set_drive(j1, pwm[1], bridge[1])
+            if frames:
+                if board.address in self._silent:
+                    self.stats.silenced += len(frames)
+                else:
+                    for ident, data in frames:
+                        send(ident, data)
+        if self._delayed:
+            self._release_delayed(ms)
+        arm.step()
+        self._ms = ms + 1
+        self.stats.cycles += 1
+
+    def _send(self, ident: int, data: bytes) -> None:
+        if self._faulty_tx:
+            f = self.faults
+            rng = self._rng
+            if f.drop and rng.random() < f.drop:
+                self.stats.dropped += 1
+                return
+            if f.corrupt and data and rng.random() < f.corrupt:
+                buf = bytearray(data)
+                buf[rng.randrange(len(buf))] ^= rng.randrange(1, 256)
+                data = bytes(buf)
+                self.stats.corrupted += 1
+            if f.delay_ms:
+                self._delayed.append((self._ms + f.delay_ms, ident, data))
+                return
+        self._transmit(ident, data)
+
+    def _transmit(self, ident: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=ident, data=data, is_extended_id=False))
+        except can.CanError as exc:
+            self.stats.tx_errors += 1
+            if self.stats.tx_errors == 1:
+                log.warning("emulator: the bus refused a frame (%s); further refusals are only counted", exc)
+            return
+        self.stats.tx += 1
+
+    def _release_delayed(self, ms: int) -> None:
+        q = self._delayed
+        while q and q[0][0] <= ms:
+            _, ident, data = q.popleft()
+            self._transmit(ident, data)
+
+    def _drain(self) -> None:
+        """Move every frame waiting on the bus into the accepting boards' receive queues (non-blocking)."""
+        recv = self.bus.recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            self._accept(msg)
+
+    def _accept(self, msg: can.Message) -> None:
+        self.stats.rx += 1
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.stats.rx_ignored += 1
+            return
+        drop = self.faults.drop
+        if drop and self._rng.random() < drop:
+            self.stats.dropped += 1
+            return
+        ident = msg.arbitration_id
+        data = bytes(msg.data)
+        taken = False
+        for board in self.boards.values():
+            if board.accepts(ident):
+                board.receive(ident, data)
+                taken = True
+        if not taken:
+            self.stats.rx_ignored += 1
+
+    def _wait_receiving(self, deadline: float) -> None:
+        """Block in ``bus.recv`` until the deadline, taking in frames as they arrive."""
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            msg = self.bus.recv(remaining)
+            if msg is not None:
+                self._accept(msg)
+
+    # -- faults ----------------------------------------------------------------------------------------------------
+
+    def _schedule(self) -> deque[tuple[int, Callable[[], None]]]:
+        events: list[tuple[int, Callable[[], None]]] = []
+        f = self.faults
+        for addr, at in f.silent:
+            self._need_board(addr, "silent")
+            events.append((_ms(at), lambda a=addr: self._silent.add(a)))
+        for joint, at in f.stuck:
+            if not 0 <= joint < len(self.robot.joints):
+                raise ValueError(f"faults: stuck joint index {joint} out of range")
+            events.append((_ms(at), lambda j=joint: self._freeze(j)))
+        for bit in f.bits:
+            board = self._need_board(bit.board, "fault")
+            if bit.axis is None:
+                events.append((_ms(bit.at_s), lambda b=board, k=bit.kind: b.set_can_status(
+                    b.can_status | BOARD_FAULTS[k])))
+            else:
+                events.append((_ms(bit.at_s), lambda b=board, ax=bit.axis, k=bit.kind: b.raise_fault(
+                    ax, AXIS_FAULTS[k])))
+        events.sort(key=lambda e: e[0])
+        return deque(events)
+
+    def _need_board(self, addr: int, what: str) -> BoardFirmware:
+        if addr not in self.boards:
+            raise ValueError(f"faults: {what}: no emulated board {addr} (boards: "
+                             f"{', '.join(str(b) for b in self.boards)})")
+        return self.boards[addr]
+
+    def _freeze(self, joint: int) -> None:
+        self._stuck[joint] = self.arm.encoder_ticks()[joint]
+
+    # -- viewer ----------------------------------------------------------------------------------------------------
+
+    def _open_viewer(self) -> object | None:
+        """MuJoCo's passive viewer (a ``mujoco.viewer.Handle``) when a display exists, else None."""
+        import os
+
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            log.warning("emulator: --view needs a display (DISPLAY/WAYLAND_DISPLAY unset); running without viewer")
+            return None
+        try:
+            import mujoco.viewer
+        except ImportError as exc:
+            log.warning("emulator: the MuJoCo viewer is unavailable (%s); running without viewer", exc)
+            return None
+        return mujoco.viewer.launch_passive(self.arm.model, self.arm.data)
+
+
+def _ms(seconds: float) -> int:
+    return round(seconds * 1000.0)
