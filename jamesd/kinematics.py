@@ -102,6 +102,9 @@ class ArmKinematics:
         self.q_max: np.ndarray = q_max
 
         self._qp = np.zeros(m.nq)  # the Pinocchio-ordered configuration, reused every call
+        # A numpy view into the workspace's hand placement (data.oMf lives as long as the Data and is never
+        # resized); indexing data.oMf per call costs more than the kinematics itself.
+        self._x_view = self._data.oMf[self._fid].translation
         if check_closed_form:
             self._check_closed_form(robot)
 
@@ -125,7 +128,8 @@ class ArmKinematics:
         """Hand position [3] (m, base frame, z up) at joint angles ``q`` [4] (rad, model convention)."""
         self._qp[self._iq] = q
         pin.forwardKinematics(self.model, self._data, self._qp)
-        return pin.updateFramePlacement(self.model, self._data, self._fid).translation.copy()  # a view otherwise
+        pin.updateFramePlacement(self.model, self._data, self._fid)
+        return self._x_view.copy()
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Translational Jacobian [3, 4] (m/rad) of the hand, world-aligned, columns in the daemon's order."""
@@ -134,9 +138,9 @@ class ArmKinematics:
     def fk_jac(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hand position [3] (m) and translational Jacobian [3, 4] (m/rad) from one kinematics pass.
 
-        Both are new arrays (≈0.3 µs of copying; Pinocchio's translation is a view into its workspace), so a
+        Both are new arrays (≈0.3 µs of copying; the hand placement lives in the Pinocchio workspace), so a
         caller may keep them across calls.
         """
         self._qp[self._iq] = q
         J6 = pin.computeFrameJacobian(self.model, self._data, self._qp, self._fid, pin.LOCAL_WORLD_ALIGNED)
-        return self._data.oMf[self._fid].translation.copy(), J6.take(self._iq, axis=1)[:3]
+        return self._x_view.copy(), J6.take(self._iq, axis=1)[:3]  # computeFrameJacobian updates oMf[hand]
