@@ -1,0 +1,246 @@
+"""The trained stage networks of eq. (4): the weights file (load, validate, save) and the forward passes.
+
+A weights file is an ``.npz`` readable with ``np.load(path, allow_pickle=False)`` holding (the contract other
+tools read):
+
+* ``K`` float64 [N, ν, 6], ``k`` [N, ν], ``C`` [N, 3, ν], ``b`` [N, 3]: the N stage networks
+  ``μ_i(ξ) = U·tanh(C_i·tanh(K_i·(ξ / in_scale) + k_i) + b_i)``;
+* ``in_scale`` [6]: input normalisation (m, m/s), order of ξ ``[dx, dvx, dy, dvy, dz, dvz]``;
+* scalars ``dt`` (s), ``U`` (m/s²), ``alpha``, ``beta``, ``N``; ``V`` [6] running and ``VN`` [6] terminal
+  state weights;
+* ``meta``: a JSON string (preset, samples, seed, training time, final cost, package version, certificate).
+
+:func:`load` validates everything once, at start-up, with a :class:`WeightsError` naming the problem; the online
+planner then uses :class:`Mu0`, an allocation-free forward pass of the first stage network (the RH law).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jamesd.planner.problem import NU, NX, Preset
+
+#: The shipped weights directory (repository root ``weights/``).
+WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "weights"
+#: The daemon's default planner (the ``reach`` preset).
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "reach_rh.npz"
+
+_ARRAYS = ("K", "k", "C", "b", "in_scale", "V", "VN")
+_SCALARS = ("dt", "U", "alpha", "beta", "N")
+_REQUIRED = (*_ARRAYS, *_SCALARS, "meta")
+
+
+class WeightsError(ValueError):
+    """A weights file is missing, malformed, or incompatible with the loop; the message says which and why."""
+
+
+@dataclass
+class Network:
+    """The N stage networks of one trained problem (all arrays float64, SI units).
+
+    Attributes:
+        K: hidden weights [N, ν, 6] (act on ξ / in_scale).
+        k: hidden biases [N, ν].
+        C: output weights [N, 3, ν].
+        b: output biases [N, 3].
+        in_scale: input normalisation [6] (m, m/s).
+        dt: planner step (s).
+        U: control bound (m/s²).
+        alpha, beta: control-cost parameters of eq. (11).
+        V: running state weights [6]; VN: terminal state weights [6].
+        meta: training record (preset, samples, seed, time, cost, version, certificate).
+    """
+
+    K: np.ndarray
+    k: np.ndarray
+    C: np.ndarray
+    b: np.ndarray
+    in_scale: np.ndarray
+    dt: float
+    U: float
+    alpha: float
+    beta: float
+    V: np.ndarray
+    VN: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def N(self) -> int:  # noqa: N802 (the paper's name)
+        """Horizon (number of stage networks)."""
+        return int(self.K.shape[0])
+
+    @property
+    def nu(self) -> int:
+        """Hidden units per stage network (ν)."""
+        return int(self.K.shape[1])
+
+    def preset(self, name: str | None = None) -> Preset:
+        """The finite-horizon problem these networks were trained for (sampling ranges from ``in_scale``)."""
+        return Preset(
+            name=name or str(self.meta.get("preset", {}).get("name", "weights")),
+            alpha=float(self.alpha), beta=float(self.beta), V=tuple(float(v) for v in self.V),
+            VN=tuple(float(v) for v in self.VN), N=self.N, nu=self.nu, dt=float(self.dt), U=float(self.U),
+            pos_range=float(self.in_scale[0]), vel_range=float(self.in_scale[1]),
+        )
+
+    def mu(self, i: int, xi: np.ndarray) -> np.ndarray:
+        """Stage network i on a batch: xi [B, 6] (m, m/s) -> u [B, 3] (m/s²). Allocates; not for the tick."""
+        z = np.asarray(xi, dtype=float) / self.in_scale
+        h = np.tanh(z @ self.K[i].T + self.k[i])
+        return self.U * np.tanh(h @ self.C[i].T + self.b[i])
+
+    def mu0(self) -> Mu0:
+        """The allocation-free forward pass of the RH law μ_0."""
+        return Mu0(self)
+
+
+class Mu0:
+    """μ_0(ξ) for one sample with preallocated buffers (the receding-horizon law, evaluated every planner step).
+
+    The input normalisation and the biases are folded into augmented matrices at construction, so one call is
+    five numpy operations with ``out=`` and no allocation.
+    """
+
+    def __init__(self, net: Network) -> None:
+        nu = net.nu
+        # K_aug [ν, 7] = [K_0 / in_scale | k_0] acts on the augmented input [ξ, 1].
+        self._Ka = np.ascontiguousarray(np.hstack([net.K[0] / net.in_scale, net.k[0][:, None]]))
+        # C_aug [3, ν+1] = [C_0 | b_0] acts on the augmented hidden layer [tanh(.), 1].
+        self._Ca = np.ascontiguousarray(np.hstack([net.C[0], net.b[0][:, None]]))
+        self._U = float(net.U)
+        self.xi = np.zeros(NX + 1)  # input buffer [ξ, 1]: write ξ into xi[:6] (or use __call__)
+        self.xi[NX] = 1.0
+        self._h = np.zeros(nu + 1)
+        self._h[nu] = 1.0
+        self._hv = self._h[:nu]
+        self.u = np.zeros(NU)  # output buffer (m/s²)
+
+    def evaluate(self) -> np.ndarray:
+        """μ_0 of the state already written into ``self.xi[:6]``; returns the ``self.u`` buffer (overwritten)."""
+        np.dot(self._Ka, self.xi, out=self._hv)
+        np.tanh(self._hv, out=self._hv)
+        np.dot(self._Ca, self._h, out=self.u)
+        np.tanh(self.u, out=self.u)
+        np.multiply(self.u, self._U, out=self.u)
+        return self.u
+
+    def __call__(self, xi: np.ndarray) -> np.ndarray:
+        """μ_0(ξ) for ξ [6] (m, m/s); returns the internal ``u`` buffer [3] (m/s², overwritten on the next call)."""
+        self.xi[:NX] = xi
+        return self.evaluate()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Files
+
+def _check_period(dt: float, period_s: float) -> None:
+    if not (math.isfinite(period_s) and period_s > 0.0):
+        raise WeightsError(f"loop period must be a positive number of seconds, not {period_s!r}")
+    ratio = dt / period_s
+    n = round(ratio)
+    if n < 1 or abs(ratio - n) > 1e-6 * max(1.0, ratio):
+        raise WeightsError(
+            f"loop period {period_s * 1e3:g} ms does not divide the planner step dt = {dt * 1e3:g} ms "
+            f"(dt/period = {ratio:.6g}); use a period such as {dt * 1e3:g}, {dt * 500:g} or {dt * 250:g} ms, "
+            "or weights trained with a compatible dt")
+
+
+def ticks_per_step(dt: float, period_s: float) -> int:
+    """Loop ticks per planner step (dt / period, an integer); WeightsError if the period does not divide dt."""
+    _check_period(dt, period_s)
+    return round(dt / period_s)
+
+
+def validate(net: Network, period_s: float | None = None, source: str = "weights") -> Network:
+    """Check shapes, finiteness and parameter ranges (and that ``period_s`` divides dt); returns ``net``."""
+    K = net.K
+    if K.ndim != 3 or K.shape[2] != NX or K.shape[0] < 1 or K.shape[1] < 1:
+        raise WeightsError(f"{source}: K must have shape [N, nu, {NX}], got {list(K.shape)}")
+    N, nu = K.shape[0], K.shape[1]
+    expect = {"k": (N, nu), "C": (N, NU, nu), "b": (N, NU), "in_scale": (NX,), "V": (NX,), "VN": (NX,)}
+    for name, shape in expect.items():
+        arr = getattr(net, name)
+        if arr.shape != shape:
+            raise WeightsError(f"{source}: {name} must have shape {list(shape)} (N={N}, nu={nu}), "
+                               f"got {list(arr.shape)}")
+    for name in _ARRAYS:
+        arr = getattr(net, name)
+        if not np.all(np.isfinite(arr)):
+            bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+            raise WeightsError(f"{source}: {name} has {bad} non-finite value(s)")
+    for name in ("dt", "U", "alpha", "beta"):
+        v = getattr(net, name)
+        if not (math.isfinite(v) and v > 0.0):
+            raise WeightsError(f"{source}: {name} must be a positive finite number, got {v!r}")
+    if np.any(net.in_scale <= 0.0):
+        raise WeightsError(f"{source}: in_scale must be positive, got {net.in_scale.tolist()}")
+    if np.any(net.V < 0.0) or np.any(net.VN < 0.0):
+        raise WeightsError(f"{source}: state weights V and VN must be >= 0")
+    if period_s is not None:
+        try:
+            _check_period(net.dt, period_s)
+        except WeightsError as e:
+            raise WeightsError(f"{source}: {e}") from None
+    return net
+
+
+def load(path: str | Path, period_s: float | None = None) -> Network:
+    """Load and validate a weights file; ``period_s`` (s), if given, must divide its dt. Raises WeightsError."""
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise WeightsError(f"{src}: no such weights file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {key: z[key] for key in z.files}
+    except (OSError, ValueError, EOFError) as e:  # not a zip, truncated, or object arrays
+        raise WeightsError(f"{src}: not a readable .npz weights file ({e})") from None
+    missing = [key for key in _REQUIRED if key not in data]
+    if missing:
+        raise WeightsError(f"{src}: missing field(s) {', '.join(missing)}")
+    arrays: dict[str, np.ndarray] = {}
+    for key in _ARRAYS:
+        arr = data[key]
+        if arr.dtype.kind not in "fiu":
+            raise WeightsError(f"{src}: {key} must be a float array, got dtype {arr.dtype}")
+        arrays[key] = np.ascontiguousarray(arr, dtype=np.float64)
+    scalars: dict[str, float] = {}
+    for key in _SCALARS:
+        arr = data[key]
+        if arr.shape != () or arr.dtype.kind not in "fiu":
+            raise WeightsError(f"{src}: {key} must be a numeric scalar, got shape {list(arr.shape)} "
+                               f"dtype {arr.dtype}")
+        scalars[key] = float(arr)
+    try:
+        meta = json.loads(str(data["meta"]))
+    except json.JSONDecodeError as e:
+        raise WeightsError(f"{src}: meta is not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise WeightsError(f"{src}: meta must be a JSON object")
+    net = Network(K=arrays["K"], k=arrays["k"], C=arrays["C"], b=arrays["b"], in_scale=arrays["in_scale"],
+                  dt=scalars["dt"], U=scalars["U"], alpha=scalars["alpha"], beta=scalars["beta"],
+                  V=arrays["V"], VN=arrays["VN"], meta=meta)
+    if scalars["N"] != net.K.shape[0]:
+        raise WeightsError(f"{src}: N = {scalars['N']:g} but K holds {net.K.shape[0]} stage networks")
+    return validate(net, period_s, src)
+
+
+def save(net: Network, path: str | Path) -> Path:
+    """Validate and write ``net`` to ``path`` (.npz, no pickles); written atomically; returns the path."""
+    path = Path(path)
+    validate(net, None, str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, K=net.K.astype(np.float64), k=net.k.astype(np.float64), C=net.C.astype(np.float64),
+             b=net.b.astype(np.float64), in_scale=np.asarray(net.in_scale, dtype=np.float64),
+             dt=np.float64(net.dt), U=np.float64(net.U), alpha=np.float64(net.alpha),
+             beta=np.float64(net.beta), N=np.int64(net.N), V=np.asarray(net.V, dtype=np.float64),
+             VN=np.asarray(net.VN, dtype=np.float64), meta=np.array(json.dumps(net.meta, sort_keys=True)))
+    tmp.replace(path)
+    return path

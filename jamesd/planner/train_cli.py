@@ -1,0 +1,226 @@
+"""``jamesd-train``: train the receding-horizon planner offline (Extended Ritz Method) and export a weights file.
+
+Example (the shipped files)::
+
+    jamesd-train --preset paper --samples 1e7 --seed 1 --out weights/paper_rh.npz --checkpoint /tmp/paper.ckpt.npz
+    jamesd-train --preset reach --set U=1.0 --set V=1,10,1,10,1,10 --samples 1e6 --out /tmp/try.npz --no-certify
+
+Any preset field can be overridden with ``--set FIELD=VALUE`` (vectors comma-separated) or a TOML file
+(``--config``: top-level keys are preset fields, a ``[train]`` table holds training options); the command line
+wins over the file. A progress bar (samples/s, running cost, ETA) goes to stderr. With ``--checkpoint PATH`` the
+run saves its optimiser state periodically and on Ctrl-C, and resumes from PATH when it exists (same preset and
+options). The export writes ``OUT`` (.npz) and ``OUT`` with suffix ``.json`` (the same record, readable), with the
+certificate against the exact solver unless ``--no-certify``.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread per training process: the chain's products are tiny and workers already use the cores.
+# (Effective only when numpy is first imported below, as it is for the console script.)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from jamesd.planner import erim
+from jamesd.planner.problem import NX, PRESETS, Preset, get_preset
+
+_VECTOR_FIELDS = ("V", "VN")
+_INT_FIELDS = ("N", "nu")
+_FLOAT_FIELDS = ("alpha", "beta", "dt", "U", "pos_range", "vel_range")
+_PRESET_FIELDS = ("name", *_VECTOR_FIELDS, *_INT_FIELDS, *_FLOAT_FIELDS)
+_TRAIN_FIELDS = tuple(f.name for f in dataclasses.fields(erim.TrainConfig))
+
+
+class UsageError(ValueError):
+    """A command-line or config-file value is invalid; the message names it."""
+
+
+def _as_int(key: str, value: Any) -> int:
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise UsageError(f"{key}: expected an integer, got {value!r}") from None
+    if not math.isfinite(f) or f != int(f):
+        raise UsageError(f"{key}: expected an integer, got {value!r}")
+    return int(f)
+
+
+def _as_float(key: str, value: Any) -> float:
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise UsageError(f"{key}: expected a number, got {value!r}") from None
+    if not math.isfinite(f):
+        raise UsageError(f"{key}: expected a finite number, got {value!r}")
+    return f
+
+
+def coerce_preset_field(key: str, value: Any) -> Any:
+    """A preset field's value from a string (``--set``) or a TOML value, checked for type and range."""
+    if key not in _PRESET_FIELDS:
+        raise UsageError(f"unknown preset field {key!r} (known: {', '.join(_PRESET_FIELDS)})")
+    if key == "name":
+        return str(value)
+    if key in _VECTOR_FIELDS:
+        items = value.split(",") if isinstance(value, str) else list(value) if isinstance(value, list) else None
+        if items is None:
+            raise UsageError(f"{key}: expected {NX} comma-separated numbers, got {value!r}")
+        vec = tuple(_as_float(key, v) for v in items)
+        if len(vec) != NX:
+            raise UsageError(f"{key}: expected {NX} values (order dx, dvx, dy, dvy, dz, dvz), got {len(vec)}")
+        if any(v < 0 for v in vec):
+            raise UsageError(f"{key}: weights must be >= 0")
+        return vec
+    if key in _INT_FIELDS:
+        n = _as_int(key, value)
+        if n < 1:
+            raise UsageError(f"{key}: must be >= 1, got {n}")
+        return n
+    f = _as_float(key, value)
+    if f <= 0:
+        raise UsageError(f"{key}: must be > 0, got {f}")
+    return f
+
+
+def coerce_train_field(key: str, value: Any) -> Any:
+    """A training option's value (TOML ``[train]`` table), by the type of its default."""
+    if key not in _TRAIN_FIELDS:
+        raise UsageError(f"unknown training option {key!r} (known: {', '.join(_TRAIN_FIELDS)})")
+    default = getattr(erim.TrainConfig(), key)
+    if isinstance(default, str):
+        return str(value)
+    if isinstance(default, int):
+        return _as_int(f"train.{key}", value)
+    return _as_float(f"train.{key}", value)
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``["alpha=0.02", "V=1,10,1,10,5,10"]`` -> coerced preset overrides."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise UsageError(f"--set expects FIELD=VALUE, got {item!r}")
+        out[key.strip()] = coerce_preset_field(key.strip(), value.strip())
+    return out
+
+
+def read_config(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A TOML file -> (preset overrides, training options)."""
+    try:
+        table = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise UsageError(f"--config {path}: {e}") from None
+    train_table = table.pop("train", {})
+    if not isinstance(train_table, dict):
+        raise UsageError(f"--config {path}: [train] must be a table")
+    preset = {k: coerce_preset_field(k, v) for k, v in table.items()}
+    train = {k: coerce_train_field(k, v) for k, v in train_table.items()}
+    return preset, train
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The jamesd-train argument parser."""
+    d = erim.TrainConfig()
+    ap = argparse.ArgumentParser(prog="jamesd-train", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="paper", help=f"problem preset ({', '.join(sorted(PRESETS))})")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help=f"override a preset field ({', '.join(_PRESET_FIELDS)}); vectors comma-separated")
+    ap.add_argument("--config", type=Path, help="TOML file: preset fields at top level, [train] options")
+    ap.add_argument("--samples", type=float, help=f"random initial states in total (default {d.samples:g})")
+    ap.add_argument("--seed", type=int, help=f"seed of the initialisation and the samples (default {d.seed})")
+    ap.add_argument("--batch", type=int, help=f"mini-batch per worker step (default {d.batch})")
+    ap.add_argument("--optimizer", choices=("adam", "sgd"), help=f"default {d.optimizer}")
+    ap.add_argument("--lr", type=float, help=f"initial step size (default {d.lr:g})")
+    ap.add_argument("--lr-final", type=float, help=f"final step size, exponential decay (default {d.lr_final:g})")
+    ap.add_argument("--momentum", type=float, help=f"eta of eq. (5) for sgd (default {d.momentum:g})")
+    ap.add_argument("--workers", type=int, help=f"training processes (default {d.workers})")
+    ap.add_argument("--sync-every", type=int, help=f"steps between parameter averagings (default {d.sync_every})")
+    ap.add_argument("--checkpoint", type=Path, help="checkpoint file: resumed if it exists, saved periodically")
+    ap.add_argument("--checkpoint-every", type=float, help=f"seconds between saves (default {d.checkpoint_every_s:g})")
+    ap.add_argument("--out", type=Path, required=True, help="weights file to write (.npz)")
+    ap.add_argument("--no-certify", action="store_true", help="skip the certificate against the exact solver")
+    ap.add_argument("--cert-fh", type=int, default=500, help="held-out states of the FH certificate (default 500)")
+    ap.add_argument("--cert-rh", type=int, default=100, help="held-out states of the RH certificate (default 100)")
+    ap.add_argument("--cert-steps", type=int, default=150, help="closed-loop steps of the RH certificate")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    return ap
+
+
+def configure(args: argparse.Namespace) -> tuple[Preset, erim.TrainConfig]:
+    """The preset and the training configuration from parsed arguments (file < command line)."""
+    try:
+        preset = get_preset(args.preset)
+    except KeyError as e:
+        raise UsageError(str(e.args[0])) from None
+    preset_changes: dict[str, Any] = {}
+    train: dict[str, Any] = {}
+    if args.config is not None:
+        preset_changes, train = read_config(args.config)
+    preset_changes.update(parse_set(args.set))
+    cli = {"samples": args.samples, "seed": args.seed, "batch": args.batch, "optimizer": args.optimizer,
+           "lr": args.lr, "lr_final": args.lr_final, "momentum": args.momentum, "workers": args.workers,
+           "sync_every": args.sync_every, "checkpoint_every_s": args.checkpoint_every}
+    for key, value in cli.items():
+        if value is not None:
+            train[key] = coerce_train_field(key, value)
+    try:
+        cfg = erim.TrainConfig(**train)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return preset.replace(**preset_changes), cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``jamesd-train``; returns the exit code (0 done, 2 usage error, 130 interrupted)."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        preset, cfg = configure(args)
+    except UsageError as e:
+        ap.error(str(e))
+    if args.out.suffix != ".npz":
+        ap.error(f"--out must end in .npz, got {args.out}")
+    log = sys.stderr
+    log.write(f"jamesd-train: preset {preset.name} (N={preset.N}, nu={preset.nu}, dt={preset.dt:g} s, "
+              f"U={preset.U:g} m/s^2), {cfg.samples:.3g} samples, batch {cfg.batch}, {cfg.optimizer}, "
+              f"{cfg.workers} worker(s)\n")
+    try:
+        result = erim.train(preset, cfg, checkpoint=args.checkpoint, progress=None if args.quiet else log)
+    except ValueError as e:  # a checkpoint from another configuration
+        log.write(f"jamesd-train: error: {e}\n")
+        return 2
+    if not result.completed:
+        where = f"; resume with the same command (checkpoint {args.checkpoint})" if args.checkpoint else ""
+        log.write(f"jamesd-train: interrupted after {result.samples:.3g} samples{where}\n")
+        return 130
+    net = erim.export(result, preset, cfg, args.out, certify=not args.no_certify,
+                      certify_kwargs={"n_fh": args.cert_fh, "n_rh": args.cert_rh, "rh_steps": args.cert_steps},
+                      log=log)
+    side = args.out.with_suffix(".json")
+    side.write_text(json.dumps(net.meta, indent=2, sort_keys=True) + "\n")
+    summary = {"out": str(args.out), "samples": result.samples, "seconds": round(result.seconds, 1),
+               "samples_per_s": round(result.samples / max(result.seconds, 1e-9)),
+               "heldout_cost": net.meta["final_cost"]["heldout_mean"]}
+    cert = net.meta.get("certificate")
+    if cert:
+        summary["fh_gap_mean_pct"] = 100 * cert["fh"]["mean_rel_gap"]
+        summary["rh_gap_mean_pct"] = 100 * cert["rh"]["mean_rel_gap"]
+        summary["rh_gap_p95_pct"] = 100 * cert["rh"]["p95_rel_gap"]
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

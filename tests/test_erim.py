@@ -1,0 +1,188 @@
+"""ERIM trainer: the chain against the problem definition, gradients against finite differences, the optimisers
+decrease the cost, parallel training, checkpoints/resume, and the jamesd-train command end to end."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jamesd.planner import erim, network, train_cli
+from jamesd.planner.problem import PAPER, sample_states, step, trajectory_cost
+
+TINY = PAPER.replace(name="tiny", N=6, nu=5)
+
+
+def _theta(p=TINY, seed: int = 0) -> np.ndarray:
+    return erim.init_params(p.N, p.nu, np.random.default_rng(seed))
+
+
+def _mean_cost(theta: np.ndarray, p, xi0: np.ndarray) -> float:
+    chain = erim.Chain(p, len(xi0))
+    chain.forward(theta, xi0)
+    return float(chain.cost().mean())
+
+
+def test_chain_cost_equals_problem_cost_of_its_controls() -> None:
+    theta = _theta()
+    xi0 = sample_states(np.random.default_rng(1), 9, TINY)
+    chain = erim.Chain(TINY, 9)
+    chain.forward(theta, xi0)
+    J = chain.cost()
+    net = erim.to_network(theta, TINY)
+    xi, us = xi0.copy(), []
+    for i in range(TINY.N):  # the chain is the stage networks applied along the trajectory
+        u = net.mu(i, xi)
+        np.testing.assert_allclose(chain.X[i], xi, atol=1e-13)
+        us.append(u)
+        xi = step(xi, u, TINY.dt)
+    np.testing.assert_allclose(J, trajectory_cost(xi0, np.stack(us, axis=1), TINY), rtol=1e-12)
+
+
+def test_init_follows_the_nguyen_widrow_rule() -> None:
+    p = PAPER
+    K, k, C, b = erim.unpack(_theta(p), p.N, p.nu)
+    a_w = (0.7 / 6) * 40 ** (1 / 6)
+    a_b = 0.7 * 40 ** (1 / 6)
+    assert np.abs(K).max() <= a_w and np.abs(K).max() > 0.95 * a_w
+    assert np.abs(k).max() <= a_b and np.abs(k).max() > 0.95 * a_b
+    assert np.abs(C).max() <= (0.7 / 40) * 3 ** (1 / 40)
+    assert np.abs(b).max() <= 0.7 * 3 ** (1 / 40)
+
+
+def test_weight_gradient_matches_finite_differences() -> None:
+    theta = _theta(seed=2)
+    xi0 = sample_states(np.random.default_rng(3), 8, TINY)
+    chain = erim.Chain(TINY, 8)
+    grad = np.zeros_like(theta)
+    chain.loss_grad(theta, xi0, grad)
+    # Every parameter of every stage: stage 0's weights act through the whole chain.
+    num = np.zeros_like(theta)
+    eps = 1e-6
+    for j in range(theta.size):
+        d = np.zeros_like(theta)
+        d[j] = eps
+        num[j] = (_mean_cost(theta + d, TINY, xi0) - _mean_cost(theta - d, TINY, xi0)) / (2 * eps)
+    assert np.abs(grad).max() > 1e-3
+    np.testing.assert_allclose(grad, num, rtol=1e-5, atol=1e-7 * np.abs(num).max())
+
+
+def test_gradient_through_the_full_chain_wrt_initial_state() -> None:
+    p = PAPER.replace(name="chain", N=20, nu=7)  # a longer chain
+    theta = _theta(p, seed=4)
+    xi0 = sample_states(np.random.default_rng(5), 4, p)
+    chain = erim.Chain(p, 4)
+    chain.loss_grad(theta, xi0, np.zeros_like(theta))
+    eps = 1e-6
+    for s in range(4):
+        for j in range(6):
+            a, b = xi0.copy(), xi0.copy()
+            a[s, j] += eps
+            b[s, j] -= eps
+            ca, cb = erim.Chain(p, 4), erim.Chain(p, 4)
+            ca.forward(theta, a)
+            cb.forward(theta, b)
+            num = (ca.cost()[s] - cb.cost()[s]) / (2 * eps)
+            assert chain.lam0[s, j] == pytest.approx(num, rel=1e-6, abs=1e-6)
+
+
+def test_random_direction_derivative_of_the_paper_sized_chain() -> None:
+    p = PAPER
+    theta = _theta(p, seed=6)
+    xi0 = sample_states(np.random.default_rng(7), 5, p)
+    grad = np.zeros_like(theta)
+    erim.Chain(p, 5).loss_grad(theta, xi0, grad)
+    d = np.random.default_rng(8).standard_normal(theta.size)
+    eps = 1e-6
+    num = (_mean_cost(theta + eps * d, p, xi0) - _mean_cost(theta - eps * d, p, xi0)) / (2 * eps)
+    assert float(grad @ d) == pytest.approx(num, rel=1e-6)
+
+
+@pytest.mark.parametrize("optimizer,lr", [("adam", 3e-3), ("sgd", 3e-4)])
+def test_training_decreases_the_heldout_cost(optimizer: str, lr: float) -> None:
+    p = PAPER.replace(name="small", N=10, nu=8)
+    cfg = erim.TrainConfig(samples=20_000, batch=20, optimizer=optimizer, lr=lr, lr_final=lr / 10, workers=1,
+                           seed=3)
+    before = erim.heldout_cost(erim.init_params(p.N, p.nu, np.random.default_rng([3, 0])), p, n=500)
+    result = erim.train(p, cfg)
+    after = erim.heldout_cost(result.theta, p, n=500)
+    assert result.completed and result.samples == 20_000
+    assert after < 0.6 * before, (before, after)
+
+
+def test_two_workers_average_parameters_and_train() -> None:
+    p = PAPER.replace(name="small", N=10, nu=8)
+    cfg = erim.TrainConfig(samples=20_000, batch=20, lr=3e-3, lr_final=3e-4, workers=2, sync_every=10, seed=3)
+    before = erim.heldout_cost(erim.init_params(p.N, p.nu, np.random.default_rng([3, 0])), p, n=500)
+    result = erim.train(p, cfg)
+    assert result.completed and result.samples == 20_000 and result.steps == 500
+    assert erim.heldout_cost(result.theta, p, n=500) < 0.6 * before
+    # Deterministic: the same seed gives the same parameters.
+    np.testing.assert_array_equal(erim.train(p, cfg).theta, result.theta)
+
+
+def test_checkpoint_resume_reproduces_an_uninterrupted_run(tmp_path: Path) -> None:
+    p = PAPER.replace(name="small", N=5, nu=4)
+    cfg = erim.TrainConfig(samples=4_000, batch=10, workers=1, sync_every=10, lr=3e-3, lr_final=1e-3, seed=9)
+    full = erim.train(p, cfg)
+    ckpt = tmp_path / "run.ckpt.npz"
+    calls = {"n": 0}
+
+    def stop_after_some() -> bool:
+        calls["n"] += 1
+        return calls["n"] >= 15  # stop at the 15th sync (150 of 400 steps)
+
+    part = erim.train(p, cfg, checkpoint=ckpt, stop=stop_after_some)
+    assert not part.completed and part.steps == 150 and ckpt.exists()
+    rest = erim.train(p, cfg, checkpoint=ckpt)
+    assert rest.completed and rest.steps == 400
+    np.testing.assert_allclose(rest.theta, full.theta, rtol=0, atol=1e-12)
+    other = erim.TrainConfig(samples=4_000, batch=10, workers=1, sync_every=10, lr=1e-2, lr_final=1e-3, seed=9)
+    with pytest.raises(ValueError, match="different preset or training configuration"):
+        erim.train(p, other, checkpoint=ckpt)
+
+
+def test_cli_parses_overrides_and_config_file(tmp_path: Path) -> None:
+    cfg_file = tmp_path / "t.toml"
+    cfg_file.write_text('alpha = 0.03\nVN = [40, 40, 40, 40, 40, 1]\n[train]\nbatch = 25\noptimizer = "sgd"\n')
+    ap = train_cli.build_parser()
+    args = ap.parse_args(["--preset", "paper", "--config", str(cfg_file), "--set", "alpha=0.02",
+                          "--set", "V=1,10,1,10,5,10", "--set", "N=30", "--samples", "1e5", "--out", "x.npz"])
+    preset, cfg = train_cli.configure(args)
+    assert preset.alpha == 0.02 and preset.V == (1, 10, 1, 10, 5, 10) and preset.N == 30
+    assert preset.VN == (40, 40, 40, 40, 40, 1)
+    assert cfg.batch == 25 and cfg.optimizer == "sgd" and cfg.samples == 100_000
+
+
+@pytest.mark.parametrize("item,msg", [("alpha", "FIELD=VALUE"), ("gamma=1", "unknown preset field"),
+                                      ("V=1,2,3", "expected 6 values"), ("N=2.5", "expected an integer"),
+                                      ("dt=-0.02", "must be > 0"), ("U=abc", "expected a number")])
+def test_cli_rejects_bad_overrides(item: str, msg: str) -> None:
+    with pytest.raises(train_cli.UsageError, match=msg):
+        train_cli.parse_set([item])
+
+
+def test_jamesd_train_end_to_end(tmp_path: Path) -> None:
+    """The path a user takes: the console script trains, certifies and writes a loadable weights file."""
+    out = tmp_path / "tiny.npz"
+    cmd = [sys.executable, "-m", "jamesd.planner.train_cli", "--preset", "paper", "--set", "N=8", "--set", "nu=6",
+           "--samples", "4000", "--batch", "20", "--workers", "2", "--seed", "5", "--lr", "3e-3",
+           "--checkpoint", str(tmp_path / "ck.npz"), "--cert-fh", "20", "--cert-rh", "3", "--cert-steps", "10",
+           "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "samples/s" in proc.stderr and "ETA" in proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["samples"] == 4000
+    net = network.load(out, period_s=0.005)
+    assert net.N == 8 and net.nu == 6
+    meta = net.meta
+    assert meta["samples"] == 4000 and meta["seed"] == 5 and meta["package_version"]
+    assert meta["preset"]["N"] == 8 and meta["training_seconds"] > 0
+    cert = meta["certificate"]
+    assert cert["fh"]["n"] == 20 and cert["rh"]["n"] == 3
+    assert json.loads(out.with_suffix(".json").read_text())["samples"] == 4000

@@ -1,0 +1,141 @@
+"""Online receding-horizon reference: exact zero-order hold at any dividing period, activation, re-sync, bad and
+out-of-workspace targets, and the shipped reach planner's closed loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jamesd.config import PlannerConfig
+from jamesd.planner import erim, network
+from jamesd.planner.network import WeightsError
+from jamesd.planner.problem import PAPER, POS, VEL, step
+from jamesd.planner.rh import ReferencePlanner
+
+
+def _net(seed: int = 0) -> network.Network:
+    p = PAPER.replace(name="toy", N=3, nu=6)
+    return erim.to_network(erim.init_params(p.N, p.nu, np.random.default_rng(seed)), p)
+
+
+def _reach_net() -> network.Network:
+    path = network.DEFAULT_WEIGHTS
+    if not path.exists():
+        pytest.fail(f"shipped default weights {path} are missing")
+    return network.load(path, period_s=0.01)
+
+
+@pytest.mark.parametrize("period", [0.02, 0.01, 0.005])
+def test_reference_follows_the_trained_discrete_dynamics_at_any_dividing_period(period: float) -> None:
+    net = _net()
+    target = np.array([0.25, -0.1, 0.3])
+    x0 = np.array([0.05, 0.02, -0.04])
+    planner = ReferencePlanner(net, period, resync_m=10.0)
+    planner.reset(x0)
+    # The trained model: ξ_{t+1} = f(ξ_t, μ_0(ξ_t)) with step dt.
+    xi = np.zeros((1, 6))
+    xi[0, POS] = target - x0
+    n = round(net.dt / period)
+    for _ in range(12):  # stays inside the trained box (no clipping) with this untrained toy net
+        u = net.mu(0, xi)
+        xi = step(xi, u, net.dt)
+        for _ in range(n):
+            x_ref, xd_ref, u_ref = planner.step(target, planner.x_ref.copy())  # arm follows perfectly
+        np.testing.assert_allclose(u_ref, u[0], atol=1e-12)
+        np.testing.assert_allclose(x_ref, target - xi[0, POS], atol=1e-12)
+        np.testing.assert_allclose(xd_ref, -xi[0, VEL], atol=1e-12)
+    assert planner.planner_steps == 12 and planner.resyncs == 0 and planner.clipped == 0
+
+
+def test_starts_from_the_measured_hand_and_holds_without_target() -> None:
+    net = _net()
+    planner = ReferencePlanner(net, 0.01, resync_m=0.05)
+    x_meas = np.array([0.1, 0.2, 0.3])
+    x_ref, xd_ref, _ = planner.step(np.array([np.nan, 0.0, 0.0]), x_meas)
+    assert planner.active and planner.bad_targets == 1
+    # No valid target yet: ξ = [0, −ẋ*] (hold still) from the measured hand; one tick moves at most U h²/2.
+    assert np.abs(x_ref - x_meas).max() <= 0.5 * net.U * 0.01**2 + 1e-15
+    assert np.abs(xd_ref).max() <= net.U * 0.01 + 1e-15
+
+
+def test_bad_target_keeps_the_last_valid_one() -> None:
+    net = _net()
+    a, b = ReferencePlanner(net, 0.01, 1.0), ReferencePlanner(net, 0.01, 1.0)
+    x = np.zeros(3)
+    target = np.array([0.2, 0.0, 0.1])
+    a.step(target, x)
+    b.step(target, x)
+    for k in range(20):
+        bad = np.array([np.inf, 0.0, 0.0]) if k % 3 == 0 else target
+        ra = a.step(bad, a.x_ref.copy())
+        rb = b.step(target, b.x_ref.copy())
+        np.testing.assert_array_equal(ra[0], rb[0])
+    assert a.bad_targets == 7 and b.bad_targets == 0
+
+
+def test_resync_when_the_arm_is_blocked_so_nothing_winds_up() -> None:
+    net = _reach_net()
+    resync = PlannerConfig().resync_distance_m
+    planner = ReferencePlanner(net, 0.01, resync)
+    blocked = np.array([0.0, 0.0, 0.0])
+    target = np.array([0.3, 0.0, 0.0])
+    worst = 0.0
+    for _ in range(300):  # 3 s with the hand stuck
+        x_ref, _, _ = planner.step(target, blocked)
+        worst = max(worst, float(np.linalg.norm(x_ref - blocked)))
+    assert planner.resyncs >= 1
+    # The reference never runs farther from the arm than the re-sync distance plus one tick of motion.
+    assert worst <= resync + 0.01
+    # Unblocked, it starts from where the arm is (not from a wound-up position).
+    planner.step(target, np.array([0.01, 0.0, 0.0]))
+    assert np.linalg.norm(planner.x_ref - np.array([0.01, 0.0, 0.0])) <= resync + 0.01
+
+
+def test_target_far_outside_the_workspace_is_safe() -> None:
+    net = _reach_net()
+    planner = ReferencePlanner(net, 0.01, resync_m=1e9)  # arm follows the reference exactly
+    target = np.array([5.0, -3.0, 20.0])
+    speeds = []
+    for _ in range(200):
+        x_ref, xd_ref, u = planner.step(target, planner.x_ref.copy())
+        assert np.all(np.isfinite(x_ref)) and np.all(np.abs(u) <= net.U + 1e-12)
+        speeds.append(np.abs(xd_ref).max())
+    assert planner.clipped > 0
+    # The trained box bounds the planner's input, so the speed stays within the trained velocity range.
+    assert max(speeds) <= net.in_scale[1] * 1.05
+    assert speeds[-1] > 0.0  # and it still heads for the target
+
+
+def test_reach_preset_closed_loop_meets_the_issue_goal() -> None:
+    """A still target 0.30 m away: within 1 cm in <= 2.5 s, overshoot <= 1 cm (ideal tracking of x*)."""
+    net = _reach_net()
+    planner = ReferencePlanner(net, 0.01, resync_m=1.0)
+    direction = np.array([1.0, 1.0, -0.5]) / np.linalg.norm([1.0, 1.0, -0.5])
+    for axis_dir in (np.eye(3)[0], np.eye(3)[1], np.eye(3)[2], direction):
+        planner.reset(np.zeros(3))
+        target = 0.30 * axis_dir
+        t_reach, overshoot = None, 0.0
+        for k in range(400):
+            x_ref, _, _ = planner.step(target, planner.x_ref.copy())
+            along = float(x_ref @ axis_dir)
+            overshoot = max(overshoot, along - 0.30)
+            if t_reach is None and np.linalg.norm(x_ref - target) <= 0.01:
+                t_reach = (k + 1) * 0.01
+        assert t_reach is not None and t_reach <= 2.5, (axis_dir, t_reach)
+        assert overshoot <= 0.01
+        assert np.linalg.norm(planner.x_ref - target) <= 0.01
+
+
+def test_step_reuses_its_buffers() -> None:
+    planner = ReferencePlanner(_net(), 0.005, 0.05)
+    x = np.zeros(3)
+    first = planner.step(np.ones(3) * 0.1, x)
+    again = planner.step(np.ones(3) * 0.1, x)
+    assert all(a is b for a, b in zip(first, again, strict=True))
+
+
+def test_rejects_incompatible_period_and_bad_resync() -> None:
+    with pytest.raises(WeightsError, match="does not divide"):
+        ReferencePlanner(_net(), 0.015, 0.05)
+    with pytest.raises(ValueError, match="resync_m"):
+        ReferencePlanner(_net(), 0.01, 0.0)
