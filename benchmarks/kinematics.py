@@ -55,12 +55,12 @@ def main(argv: list[str] | None = None) -> int:
         ("pin.computeFrameJacobian, fixed q", lambda: pin.computeFrameJacobian(m, d, qp, fid, pin.LOCAL_WORLD_ALIGNED)),
         ("closed form x only (numpy)", lambda: hand_position_board(signs * np.degrees(q()) + offsets)),
     ]
-    print(f"{'call':<34} {'median µs':>10} {'p90 µs':>8}")
+    print(f"{'call':<38} {'median µs':>10} {'p90 µs':>8}")
     results = {}
     for name, fn in rows:
         med, p90 = _time(fn, args.calls, args.repeats)
         results[name] = med
-        print(f"{name:<34} {med:10.2f} {p90:8.2f}")
+        print(f"{name:<38} {med:10.2f} {p90:8.2f}")
     base = results["(picking q: in all rows but the next)"]
     net = results["ArmKinematics.fk_jac (x and J)"] - base
     print(f"fk_jac net of picking q: {net:.2f} µs = {net / results['pin.computeFrameJacobian, fixed q']:.2f}x "
