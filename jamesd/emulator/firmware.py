@@ -326,6 +326,7 @@ class _Axis:
     # -- control --------------------------------------------------------------------------------------------------
 
     def compute_desired(self) -> None:
+        """compute_desired for the velocity-type modes (POSITION has its fast path in the board cycle)."""
         mode = self.mode
         previous = self.desired
         if mode == MODE_POSITION:
@@ -334,48 +335,19 @@ class _Axis:
             self.desired += self.step_trajectory_delta() + self.step_velocity()
         elif mode != MODE_DIRECT:
             return
+        self.clamp_desired(previous)
+
+    def clamp_desired(self, previous: int) -> None:
+        """check_desired_within_limits: clamp at MIN/MAX_POSITION when moving outward (velocity mode: stop)."""
         d = self.desired
         if d < self.min_pos and d - previous < 0:
             self.desired = self.min_pos
-            if mode == MODE_VELOCITY:
+            if self.mode == MODE_VELOCITY:
                 self.set_vel = 0
-        if d > self.max_pos and d - previous > 0:
+        elif d > self.max_pos and d - previous > 0:
             self.desired = self.max_pos
-            if mode == MODE_VELOCITY:
+            if self.mode == MODE_VELOCITY:
                 self.set_vel = 0
-
-    def compute_pid(self) -> int:
-        """compute_pid2: the PID in the firmware's integer arithmetic; returns the unsaturated output."""
-        error_old = self.error
-        e = _sat16(self.desired - self.position)
-        self.error = e
-        kr = self.kr
-        p = _shr(e * self.kp, kr)
-        d = _shr((e - error_old) * self.kd, kr)
-        ie = _sat16(_shr(e * self.ki, kr))
-        self.integral += ie
-        self.pd = p + d
-        return self.pd + self.integral
-
-    def enforce_limits(self, out: int) -> None:
-        """ENFORCE_LIMITS: anti-windup against TLIM, integral clamp to ±ILIM, output saturation to ±TLIM."""
-        tlim = self.tlim
-        if out > tlim:
-            if self.ki != 0:
-                self.integral = tlim - self.pd
-        elif out < -tlim and self.ki != 0:
-            self.integral = -tlim - self.pd
-        ilim = self.ilim
-        if self.integral >= ilim:
-            self.integral = ilim
-        elif self.integral < -ilim:
-            self.integral = -ilim
-        if out > tlim:
-            self.pid = tlim
-        elif out < -tlim:
-            self.pid = -tlim
-        else:
-            self.pid = _wrap16(out)
 
 
 class BoardFirmware:
@@ -504,35 +476,103 @@ class BoardFirmware:
     # -- the 1 ms cycle --------------------------------------------------------------------------------------------
 
     def _axis_cycle(self, a: _Axis, ticks: int, i: int) -> None:
-        old = a.position
+        """One axis of the cycle: encoder, speed/accel, in-position, desired + PID, saturation, PWM.
+
+        The hot path of the emulator (2 boards x 2 axes x 1 kHz), so compute_pid2 is inlined: e = desired -
+        position saturated to int16; P = (e*kp)>>kr, D = (Δe*kd)>>kr, I += sat16((e*ki)>>kr) with the
+        sign-symmetric shift; out = P + D + I + ko, then ENFORCE_LIMITS (:meth:`_saturate`).
+        """
         pos = ticks + a.enc_offset
+        speed = pos - a.position
+        if not -32768 <= speed <= 32767:
+            speed = _wrap16(speed)
+        accel = speed - a.speed
+        if not -32768 <= accel <= 32767:
+            accel = _wrap16(accel)
         a.position = pos
-        speed = _wrap16(pos - old)
-        a.accel = _wrap16(speed - a.speed)
         a.speed = speed
+        a.accel = accel
         mode = a.mode
         if mode == MODE_POSITION:
-            a.in_position = a.ended and abs(pos - a.set_point) < INPOSITION_THRESHOLD
-        else:
+            if a.ended:
+                desired = a.xf  # step_trajectory() of an ended trajectory
+                if desired != a.desired:
+                    previous = a.desired
+                    a.desired = desired
+                    a.clamp_desired(previous)
+                    desired = a.desired
+                a.prev_a = a.xf
+            else:
+                previous = a.desired
+                a.desired = a.step_trajectory()
+                a.clamp_desired(previous)
+                desired = a.desired
+            a.in_position = a.ended and -INPOSITION_THRESHOLD < pos - a.set_point < INPOSITION_THRESHOLD
+        elif mode in (MODE_VELOCITY, MODE_MIXED, MODE_DIRECT):
             a.in_position = False
-        if mode in (MODE_POSITION, MODE_VELOCITY, MODE_MIXED, MODE_DIRECT):
-            if self.g2 and (mode in (MODE_VELOCITY, MODE_MIXED)):
+            if self.g2 and mode != MODE_DIRECT:
                 a.vel_timer += 1
                 if a.vel_timer >= a.vel_timeout:
                     a.set_vel = 0
             a.compute_desired()
-            out = a.compute_pid() + a.ko
-            a.pd += a.ko
-        elif mode == MODE_HANDLE_HARD_STOPS:
-            a.pad = False
-            a.mode = MODE_IDLE
-            out = 0
+            desired = a.desired
         else:
-            out = 0
-        a.enforce_limits(out)
-        on = a.pad and a.mode != MODE_IDLE and a.mode != MODE_HW_FAULT
+            a.in_position = False
+            if mode == MODE_HANDLE_HARD_STOPS:
+                a.pad = False
+                a.mode = MODE_IDLE
+            self._saturate(a, 0)
+            self.bridge[i] = a.pad
+            self.pwm[i] = 0
+            return
+        # compute_pid2 (integer PID, sign-symmetric shifts)
+        error_old = a.error
+        e = desired - pos
+        if e > 32767:
+            e = 32767
+        elif e < -32768:
+            e = -32768
+        a.error = e
+        kr = a.kr
+        p = e * a.kp
+        p = p >> kr if p >= 0 else -((-p) >> kr)
+        d = (e - error_old) * a.kd
+        d = d >> kr if d >= 0 else -((-d) >> kr)
+        ki = a.ki
+        if ki:
+            ie = e * ki
+            ie = ie >> kr if ie >= 0 else -((-ie) >> kr)
+            if ie > 32767:
+                ie = 32767
+            elif ie < -32768:
+                ie = -32768
+            a.integral += ie
+        ko = a.ko
+        pd = p + d + ko
+        a.pd = pd
+        self._saturate(a, pd + a.integral)
         self.bridge[i] = a.pad
-        self.pwm[i] = a.pid if on else 0
+        self.pwm[i] = a.pid if a.pad else 0
+
+    @staticmethod
+    def _saturate(a: _Axis, out: int) -> None:
+        """ENFORCE_LIMITS: anti-windup against TLIM, integral clamp to ±ILIM, output saturation to ±TLIM."""
+        tlim = a.tlim
+        if out > tlim:
+            if a.ki:
+                a.integral = tlim - a.pd
+            a.pid = tlim
+        elif out < -tlim:
+            if a.ki:
+                a.integral = -tlim - a.pd
+            a.pid = -tlim
+        else:
+            a.pid = out if -32768 <= out <= 32767 else _wrap16(out)
+        ilim = a.ilim
+        if a.integral >= ilim:
+            a.integral = ilim
+        elif a.integral < -ilim:
+            a.integral = -ilim
 
     def _broadcast(self, out: list[Frame]) -> None:
         mask = self.mask
@@ -966,6 +1006,7 @@ class BoardFirmware:
     def _g2_set_mode(self, a: _Axis, value: int) -> None:
         a.mode = value
         a.desired_vel = 0
+        a.vel_timer = 0
         self._hold(a)
         self.error = ERROR_NONE
 

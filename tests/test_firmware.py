@@ -1,0 +1,514 @@
+"""The emulated boards' firmware, driven only through CAN frames on a python-can virtual bus.
+
+A scripted PC peer (:class:`Pc`) sends commands the way canBusMotionControl does and reads what the boards send
+back; the emulator is advanced 1 ms at a time so every received frame carries the millisecond it was sent in.
+Expected values come from the firmware facts (facts §2-§4), not from the emulator's code.
+"""
+
+from __future__ import annotations
+
+import itertools
+import struct
+
+import can
+import pytest
+
+from jamesd.can.tables import load_tables
+from jamesd.config import RobotConfig
+from jamesd.emulator.emulator import Emulator
+
+ROBOT = RobotConfig()
+TABLES = {g: load_tables().generation(g) for g in ("g1", "g2")}
+_channels = itertools.count()
+
+
+def code(name: str, gen: str = "g1") -> int:
+    """Command code from the shared protocol tables."""
+    return TABLES[gen].command(name).code
+
+
+class Pc:
+    """The PC end of the bus with the emulator on the other end (its own bus object on the same channel)."""
+
+    def __init__(self, firmware: str = "g1", faults: object = None, elastic: bool = False, **kw: object) -> None:
+        channel = f"test-fw-{next(_channels)}"
+        self.gen = firmware
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.emu_bus = can.Bus(interface="virtual", channel=channel)
+        self.emu = Emulator(ROBOT, self.emu_bus, firmware, faults=faults, elastic=elastic, **kw)
+        self.log: list[tuple[int, int, bytes]] = []  # (ms the frame was sent in, identifier, data)
+
+    def close(self) -> None:
+        self.bus.shutdown()
+        self.emu_bus.shutdown()
+
+    @property
+    def ms(self) -> int:
+        return self.emu._ms
+
+    def send_raw(self, ident: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=ident, data=data, is_extended_id=False))
+
+    def send(self, board: int, name: str, axis: int = 0, payload: bytes = b"") -> None:
+        self.send_raw(board, bytes([code(name, self.gen) | (0x80 if axis else 0)]) + payload)
+
+    def run(self, seconds: float) -> None:
+        for _ in range(round(seconds * 1000)):
+            self.emu.advance(0.001)
+            sent_in = self.emu._ms - 1
+            while (msg := self.bus.recv(0)) is not None:
+                self.log.append((sent_in, msg.arbitration_id, bytes(msg.data)))
+
+    def frames(self, ident: int, since: int = 0) -> list[tuple[int, bytes]]:
+        return [(ms, d) for ms, i, d in self.log if i == ident and ms >= since]
+
+    def request(self, board: int, name: str, axis: int = 0, payload: bytes = b"") -> bytes:
+        """Send a GET, run 1 ms, return the reply's data (exactly one reply expected)."""
+        since = self.ms
+        self.send(board, name, axis, payload)
+        self.run(0.001)
+        replies = self.frames((board << 4) | 0, since)
+        assert len(replies) == 1, f"expected one reply to {name}, got {replies}"
+        return replies[0][1]
+
+    def get16(self, board: int, name: str, axis: int = 0) -> int:
+        data = self.request(board, name, axis)
+        assert len(data) == 3 and data[0] == code(name, self.gen) | (0x80 if axis else 0)
+        return struct.unpack_from("<h", data, 1)[0]
+
+    def get32(self, board: int, name: str, axis: int = 0) -> int:
+        data = self.request(board, name, axis)
+        assert len(data) == 5
+        return struct.unpack_from("<i", data, 1)[0]
+
+    def error_status(self, board: int) -> int:
+        data = self.request(board, "GET_ERROR_STATUS")
+        assert len(data) == 3 and data[1] == 0
+        return data[2]
+
+    def positions(self, board: int, since: int = 0) -> list[tuple[int, int, int]]:
+        """POSITION broadcasts of a board: (ms, ticks axis 0, ticks axis 1)."""
+        return [(ms, *struct.unpack("<ii", d)) for ms, d in self.frames(0x100 | (board << 4) | 1, since)]
+
+    def configure(self, mask: int = 0x45, tlim: bool = True, enable: bool = True) -> None:
+        """The PC's open sequence with James's PIDs and Table I limits, then enable holding position."""
+        for j in ROBOT.joints:
+            b, ax, p = j.board, j.channel, j.pid
+            gains = [("SET_P_GAIN", p.kp), ("SET_D_GAIN", p.kd), ("SET_I_GAIN", p.ki), ("SET_ILIM_GAIN", p.ilim),
+                     ("SET_OFFSET", p.offset), ("SET_SCALE", p.scale)]
+            if tlim:
+                gains.append(("SET_TLIM", p.tlim))
+            for name, v in gains:
+                self.send(b, name, ax, struct.pack("<h", v))
+            lo, hi = sorted((j.ticks(j.q_min), j.ticks(j.q_max)))
+            self.send(b, "SET_MIN_POSITION", ax, struct.pack("<i", round(lo)))
+            self.send(b, "SET_MAX_POSITION", ax, struct.pack("<i", round(hi)))
+            self.send(b, "SET_BCAST_POLICY", ax, struct.pack("<I", mask))
+            if enable:
+                if self.gen == "g1":
+                    self.send(b, "ENABLE_PWM_PAD", ax)
+                    self.send(b, "CONTROLLER_RUN", ax)
+                else:
+                    self.send(b, "SET_CONTROL_MODE", ax, bytes([TABLES["g2"].control_modes["POSITION"]]))
+        self.run(0.002)
+
+
+@pytest.fixture
+def pc():
+    p = Pc()
+    yield p
+    p.close()
+
+
+def _move(pc: Pc, joint: int, target_ticks: int, speed: int) -> None:
+    j = ROBOT.joints[joint]
+    pc.send(j.board, "POSITION_MOVE", j.channel, struct.pack("<ih", target_ticks, speed))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Power-up defaults and the PID
+
+
+def test_power_up_defaults_read_back(pc: Pc) -> None:
+    """kp 10, kd 40, ki 0, kr 3, ILIM 0x7FFF, TLIM 0, limits ±5000 ticks, mode IDLE (facts §3)."""
+    for board, axis in ((11, 0), (11, 1), (12, 0), (12, 1)):
+        assert pc.get16(board, "GET_P_GAIN", axis) == 10
+        assert pc.get16(board, "GET_D_GAIN", axis) == 40
+        assert pc.get16(board, "GET_I_GAIN", axis) == 0
+        assert pc.get16(board, "GET_SCALE", axis) == 3
+        assert pc.get16(board, "GET_ILIM_GAIN", axis) == 0x7FFF
+        assert pc.get16(board, "GET_TLIM", axis) == 0
+        assert pc.get32(board, "GET_MIN_POSITION", axis) == -5000
+        assert pc.get32(board, "GET_MAX_POSITION", axis) == 5000
+        assert pc.request(board, "GET_CONTROL_MODE", axis)[1:] == bytes([0])
+
+
+def _run_tlim0(command: bool) -> list[tuple[int, int, int]]:
+    p = Pc()
+    try:
+        p.configure(mask=0x03, tlim=False)
+        if command:
+            j = ROBOT.joints[3]
+            _move(p, 3, round(j.ticks(40.0)), 2000)
+        p.run(0.6)
+        pid_frames = p.frames(0x100 | (12 << 4) | 2)
+        assert pid_frames and all(struct.unpack("<hh", d) == (0, 0) for _, d in pid_frames)
+        assert p.get16(12, "GET_PID_OUTPUT", 1) == 0
+        assert p.get16(12, "GET_PID_ERROR", 1) != 0 or not command
+        return p.positions(12)
+    finally:
+        p.close()
+
+
+def test_tlim_zero_gives_no_output_and_no_motion() -> None:
+    """Without SET_TLIM the output saturates at 0: a commanded move changes nothing on the bus but the error."""
+    assert _run_tlim0(command=True) == _run_tlim0(command=False)
+
+
+def test_position_step_with_james_pids(pc: Pc) -> None:
+    """A 10° elbow step with james_arm.ini's PIDs lands within the MOTION_DONE band and reports done."""
+    pc.configure()
+    j = ROBOT.joints[3]
+    start = pc.positions(12)[-1][2]
+    target = round(j.ticks(ROBOT.start_q_deg[3] - 10.0))
+    speed = round(abs(target - start) * 100 / 800)  # T = 800 ms
+    _move(pc, 3, target, speed)
+    pc.run(0.4)
+    assert pc.get16(12, "MOTION_DONE", 1) == 0  # still moving
+    pc.run(0.8)
+    final = pc.positions(12)[-1][2]
+    assert abs(final - target) < 60
+    assert pc.get16(12, "MOTION_DONE", 1) == 1
+    assert pc.get32(12, "GET_DESIRED_POSITION", 1) == target
+    # the other joints held their positions
+    q = pc.emu.q_deg()
+    for i in (0, 1, 2):
+        assert q[i] == pytest.approx(ROBOT.start_q_deg[i], abs=0.1)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Trajectories (observed through the PID error with the encoder frozen: error = desired - frozen position)
+
+
+def _frozen_pc() -> Pc:
+    p = Pc(faults="stuck=q3@0")
+    p.configure(mask=0x08)  # CURRENT broadcast: i16 current0, current1, error0, error1
+    return p
+
+
+def _errors(p: Pc, since: int) -> list[tuple[int, int]]:
+    return [(ms, struct.unpack("<hhhh", d)[3]) for ms, d in p.frames(0x100 | (12 << 4) | 4, since)]
+
+
+def test_minimum_jerk_duration_and_shape() -> None:
+    p = _frozen_pc()
+    try:
+        base = p.get32(12, "GET_DESIRED_POSITION", 1)  # set-point = position at enable
+        delta, speed = 3000, 150  # T = 100*3000/150 = 2000 ms
+        start = p.ms
+        _move(p, 3, base + delta, speed)
+        p.run(2.1)
+        err = _errors(p, start)
+        t_end = next(ms for ms, e in err if e == delta) - start
+        assert 1995 <= t_end <= 2006  # within one 5 ms broadcast period of T
+        last_short = max(ms for ms, e in err if e < delta) - start
+        assert last_short >= 1990
+        for ms, e in err:
+            s = (ms - start) / 2000.0
+            if 0.05 < s < 0.95:
+                expected = delta * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)
+                assert e == pytest.approx(expected, abs=0.004 * delta)
+    finally:
+        p.close()
+
+
+def test_position_move_shorter_than_a_millisecond_jumps() -> None:
+    p = _frozen_pc()
+    try:
+        base = p.get32(12, "GET_DESIRED_POSITION", 1)
+        _move(p, 3, base + 4, 1000)  # T = 0.4 ms
+        p.run(0.002)
+        assert p.get16(12, "GET_PID_ERROR", 1) == 4
+        _move(p, 3, base + 1004, 10)  # T = 10 s, starting from the jumped desired position
+        p.run(0.003)
+        assert p.get16(12, "GET_PID_ERROR", 1) == 4
+    finally:
+        p.close()
+
+
+def _ramp_displacement(n_ms: int, vel: int, acc: int, shift: int) -> int:
+    """What the facts say: desired_vel ramps by acc per ms up to vel; position gains floor(Σ v / 2^shift)."""
+    total, v = 0, 0
+    for _ in range(n_ms):
+        v = min(v + acc, vel)
+        total += v
+    return total >> shift
+
+
+@pytest.mark.parametrize("shift", [4, 2])
+def test_velocity_move_ramp_and_shift(shift: int) -> None:
+    p = _frozen_pc()
+    try:
+        if shift != 4:
+            p.send(12, "SET_VEL_SHIFT", 1, bytes([shift]))  # G1-2Dc: one byte (len 2)
+            p.run(0.001)
+            assert p.error_status(12) == 0
+        vel, acc = 37, 3  # 37/16 ticks/ms with shift 4, reached after a 13 ms ramp
+        p.send(12, "VELOCITY_MOVE", 1, struct.pack("<hh", vel, acc))
+        t0 = p.ms  # the cycle that executes the command also takes the first velocity step
+        for n in (1, 5, 12, 13, 40, 157):
+            p.run(0.001 * (t0 + n - p.ms))
+            # the GET is answered at the start of the next cycle, before its step: the error after n steps
+            assert p.get16(12, "GET_PID_ERROR", 1) == _ramp_displacement(n, vel, acc, shift), n
+        assert p.request(12, "GET_CONTROL_MODE", 1)[1] == TABLES["g1"].control_modes["VELOCITY"]
+    finally:
+        p.close()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Limits
+
+
+def test_position_move_target_clamped_to_limits(pc: Pc) -> None:
+    pc.configure()
+    j = ROBOT.joints[3]
+    lo, hi = sorted((round(j.ticks(j.q_min)), round(j.ticks(j.q_max))))
+    _move(pc, 3, hi + 100000, 5000)
+    pc.run(0.001)
+    assert pc.get32(12, "GET_DESIRED_POSITION", 1) == hi
+    _move(pc, 3, lo - 100000, 5000)
+    pc.run(0.001)
+    assert pc.get32(12, "GET_DESIRED_POSITION", 1) == lo
+
+
+def test_velocity_move_stops_at_the_limit() -> None:
+    p = _frozen_pc()
+    try:
+        here = p.get32(12, "GET_DESIRED_POSITION", 1)
+        p.send(12, "SET_MAX_POSITION", 1, struct.pack("<i", here + 500))
+        p.send(12, "VELOCITY_MOVE", 1, struct.pack("<hh", 320, 320))  # 20 ticks/ms at once
+        p.run(0.1)
+        assert p.get16(12, "GET_PID_ERROR", 1) == 500  # desired stopped at the limit
+        assert p.get16(12, "GET_DESIRED_VELOCITY", 1) == 0  # and set_vel was zeroed
+    finally:
+        p.close()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Broadcasts
+
+
+def test_broadcast_schedule_every_5_ms_on_the_slots(pc: Pc) -> None:
+    pc.configure(mask=0x7F)
+    start = pc.ms + 10
+    pc.run(0.1)
+    g1 = TABLES["g1"]
+    for board in (11, 12):
+        for name in ("POSITION", "PID_VAL", "CURRENT", "VELOCITY"):
+            spec = g1.broadcast(name)
+            frames = pc.frames(0x100 | (board << 4) | spec.type, start)
+            times = [ms for ms, _ in frames]
+            assert len(times) >= 18
+            assert all(b - a == 5 for a, b in itertools.pairwise(times)), (board, name, times)
+            assert all(t % 5 == spec.slot for t in times), (board, name)
+            assert all(len(d) == spec.length for _, d in frames)
+        assert pc.frames(0x100 | (board << 4) | 3, start) == []  # STATUS: nothing changed
+
+
+def test_broadcast_mask_selects_types(pc: Pc) -> None:
+    pc.configure(mask=0x01 | 0x40)
+    pc.run(0.05)
+    types = {i & 0x0F for _, i, _ in pc.log if i >> 8 == 1}
+    assert types == {1, 7}
+    pc.send(11, "SET_BCAST_POLICY", 0, struct.pack("<I", 0))
+    pc.send(12, "SET_BCAST_POLICY", 0, struct.pack("<I", 0))
+    pc.run(0.002)
+    since = pc.ms
+    pc.run(0.02)
+    assert [f for f in pc.log if f[0] >= since] == []
+
+
+def test_position_and_velocity_broadcasts_match_the_arm(pc: Pc) -> None:
+    pc.configure(mask=0x41)
+    pc.run(0.02)
+    _, t0, t1 = pc.positions(11)[-1]
+    q = pc.emu.q_deg()
+    assert t0 == pytest.approx(ROBOT.joints[0].ticks(q[0]), abs=40)
+    assert t1 == pytest.approx(ROBOT.joints[1].ticks(q[1]), abs=40)
+    j = ROBOT.joints[2]
+    target = round(j.ticks(ROBOT.start_q_deg[2] + 5.0))
+    _move(pc, 2, target, 1500)
+    pc.run(0.2)
+    speeds = [struct.unpack("<hhhh", d)[0] for _, d in pc.frames(0x100 | (12 << 4) | 7)]
+    assert max(abs(s) for s in speeds) > 3  # ticks/ms, a 1 ms difference (G1 2Dc)
+
+
+def test_status_only_on_change_for_a_fault() -> None:
+    p = Pc(faults="fault=11:1:overload@0.1")
+    try:
+        p.configure(mask=0x04)
+        p.run(0.3)
+        status = p.frames(0x100 | (11 << 4) | 3)
+        assert len(status) == 1
+        ms, data = status[0]
+        assert 100 <= ms <= 105 and ms % 5 == 2
+        assert len(data) == 6 and data[2] == 0x02 and data[0] == 0
+        assert p.frames(0x100 | (12 << 4) | 3) == []
+    finally:
+        p.close()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Replies, errors, dispatch
+
+
+def test_get_reply_swaps_identifiers_and_echoes_data0(pc: Pc) -> None:
+    pc.send_raw(0x03C, bytes([code("GET_P_GAIN") | 0x80]))  # from source 3 to board 12, axis 1
+    pc.run(0.001)
+    assert pc.log == [(0, 0x0C3, bytes([code("GET_P_GAIN") | 0x80, 10, 0]))]
+
+
+def test_encoder_position_reply(pc: Pc) -> None:
+    data = pc.request(11, "GET_ENCODER_POSITION", 1)
+    assert len(data) == 7
+    ticks = struct.unpack_from("<i", data, 1)[0]
+    assert ticks == pytest.approx(ROBOT.joints[1].ticks(ROBOT.start_q_deg[1]), abs=2)
+
+
+def test_wrong_length_is_ignored_with_format_error(pc: Pc) -> None:
+    pc.send(11, "SET_P_GAIN", 0, b"\x20")  # one byte short
+    pc.run(0.001)
+    assert pc.error_status(11) == 3
+    assert pc.error_status(11) == 0  # reading clears it
+    assert pc.get16(11, "GET_P_GAIN", 0) == 10
+
+
+def test_mode_rules_and_errors(pc: Pc) -> None:
+    j = ROBOT.joints[0]
+    _move(pc, 0, round(j.ticks(30.0)), 100)  # POSITION_MOVE in IDLE
+    pc.run(0.001)
+    assert pc.error_status(11) == 2
+    pc.send(11, "CONTROLLER_IDLE", 0)  # already idle
+    pc.run(0.001)
+    assert pc.error_status(11) == 2
+    pc.send(11, "CONTROLLER_RUN", 0)
+    pc.run(0.001)
+    assert pc.error_status(11) == 0
+    assert pc.request(11, "GET_CONTROL_MODE", 0) == bytes([code("GET_CONTROL_MODE"), 1])
+    pc.send(11, "CONTROLLER_RUN", 0)  # only from IDLE
+    pc.run(0.001)
+    assert pc.error_status(11) == 2
+
+
+def test_unknown_code_defers_the_rest_of_the_queue(pc: Pc) -> None:
+    pc.send(11, "GET_P_GAIN", 0)
+    pc.send_raw(11, bytes([100]))  # not a G1 command: can_interface() returns
+    pc.send(11, "GET_D_GAIN", 0)
+    pc.run(0.003)
+    replies = pc.frames(0x0B0)
+    assert [(ms, d[0]) for ms, d in replies] == [(0, code("GET_P_GAIN")), (1, code("GET_D_GAIN"))]
+
+
+def test_g1_ignores_g2_only_commands(pc: Pc) -> None:
+    pc.send_raw(11, bytes([code("SET_CONTROL_MODE", "g2"), 1]))
+    pc.send(11, "GET_CONTROL_MODE", 0)
+    pc.run(0.003)
+    assert pc.frames(0x0B0)[0][1] == bytes([code("GET_CONTROL_MODE"), 0])  # still IDLE, answered a cycle later
+
+
+def test_discovery_reply_g1_and_pwm_off(pc: Pc) -> None:
+    pc.configure(mask=0x21)
+    pc.run(0.2)
+    before = pc.positions(12)[-1]
+    pc.send_raw(0x70F, b"\xff")  # class 7, from the PC to all boards
+    pc.run(0.001)
+    replies = {i: d for _, i, d in pc.log if i >> 8 == 7}
+    assert replies == {0x7B0: bytes([0xFF, 2, 0x01, 0x11, 1]), 0x7C0: bytes([0xFF, 2, 0x01, 0x11, 1])}
+    prints = b"".join(d[2:] for ms, i, d in pc.log if i == 0x1B6 and ms >= pc.ms - 1)
+    assert b"PWM DISABLED ON CANLOADER REQUEST" in prints
+    pc.run(0.5)
+    after = pc.positions(12)[-1]
+    assert after[1:] != before[1:]  # the arm is limp: gravity moves it
+    assert pc.request(12, "GET_CONTROL_MODE", 0)[1] == 1  # the mode is untouched (only the PWM is off)
+
+
+def test_additional_info_eight_frames(pc: Pc) -> None:
+    since = pc.ms
+    pc.send(11, "GET_ADDITIONAL_INFO")
+    pc.run(0.001)
+    frames = pc.frames(0x0B0, since)
+    assert [d[1] for _, d in frames] == list(range(8)) and all(len(d) == 6 for _, d in frames)
+    assert b"".join(d[2:] for _, d in frames).rstrip(b"\0") == b"jamesd emulator board 11"
+
+
+def test_set_encoder_position_rebases_the_counter(pc: Pc) -> None:
+    pc.send(11, "SET_ENCODER_POSITION", 0, struct.pack("<i", 1234))
+    pc.run(0.001)
+    assert struct.unpack_from("<i", pc.request(11, "GET_ENCODER_POSITION", 0), 1)[0] == pytest.approx(1234, abs=3)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# G2 (MC4) differences
+
+
+@pytest.fixture
+def g2():
+    p = Pc(firmware="g2")
+    yield p
+    p.close()
+
+
+def test_g2_discovery_and_control_mode_reply(g2: Pc) -> None:
+    g2.send_raw(0x70F, b"\xff")
+    g2.run(0.001)
+    assert [(i, len(d)) for _, i, d in g2.log] == [(0x7B0, 5), (0x7C0, 5)]
+    assert len(g2.request(11, "GET_CONTROL_MODE", 0)) == 3
+
+
+def test_g2_refuses_to_enable_before_the_pid_is_set(g2: Pc) -> None:
+    g2.send(11, "SET_CONTROL_MODE", 0, bytes([1]))
+    g2.run(0.001)
+    assert g2.request(11, "GET_CONTROL_MODE", 0)[1] == TABLES["g2"].control_modes["HW_FAULT"]
+
+
+def test_g2_velocity_needs_velocity_mode_and_times_out(g2: Pc) -> None:
+    g2.configure(mask=0x01)
+    g2.send(12, "VELOCITY_MOVE", 1, struct.pack("<hh", 160, 16))
+    g2.run(0.001)
+    assert g2.error_status(12) == 2  # position mode: refused
+    g2.send(12, "SET_CONTROL_MODE", 1, bytes([TABLES["g2"].control_modes["VELOCITY"]]))
+    g2.send(12, "SET_VEL_TIMEOUT", 1, struct.pack("<h", 50))
+    g2.send(12, "VELOCITY_MOVE", 1, struct.pack("<hh", 160, 16))
+    g2.run(0.03)
+    assert g2.get16(12, "GET_DESIRED_VELOCITY", 1) == 160
+    g2.run(0.03)
+    assert g2.get16(12, "GET_DESIRED_VELOCITY", 1) == 0  # no refresh for 50 ms: stopped
+
+
+def test_g2_stop_trajectory_and_vel_shift_length(g2: Pc) -> None:
+    g2.configure(mask=0x01)
+    g2.send(12, "SET_VEL_SHIFT", 1, bytes([4]))  # G1-2Dc length on a G2 board
+    g2.run(0.001)
+    assert g2.error_status(12) == 3
+    g2.send(12, "SET_VEL_SHIFT", 1, struct.pack("<h", 4))
+    g2.run(0.001)
+    assert g2.error_status(12) == 0
+    g2.send(12, "SET_CONTROL_MODE", 1, bytes([TABLES["g2"].control_modes["VELOCITY"]]))
+    g2.send(12, "VELOCITY_MOVE", 1, struct.pack("<hh", 800, 800))
+    g2.run(0.05)
+    g2.send(12, "STOP_TRAJECTORY", 1)
+    g2.run(0.001)
+    assert g2.get16(12, "GET_DESIRED_VELOCITY", 1) == 0
+
+
+def test_g2_broadcast_lengths(g2: Pc) -> None:
+    g2.configure(mask=0xFF)
+    start = g2.ms + 10
+    g2.run(0.05)
+    for name in ("POSITION", "PID_VAL", "CURRENT", "VELOCITY", "PID_ERROR", "STATUS"):
+        spec = TABLES["g2"].broadcast(name)
+        frames = g2.frames(0x100 | (11 << 4) | spec.type, 0 if name == "STATUS" else start)
+        assert frames, name
+        assert all(len(d) == spec.length for _, d in frames), name
+        if name != "STATUS":
+            assert all(ms % 5 == spec.slot for ms, _ in frames), name
