@@ -121,6 +121,8 @@ class RobotConfig:
         firmware: expected board firmware generation: ``auto`` (fingerprint), ``g1`` or ``g2``.
         vel_shift: VELOCITY_MOVE fixed-point shift (``[VELOCITY] Shifts``, default 4).
         start_q_deg: the emulator's documented start posture, model degrees (inside the limits, not singular).
+        position_source_boards: boards whose POSITION broadcast another board's firmware listens to (the
+            VERSION 0x0113 shoulder decoupling on board 12 reads board 11's): it stays on, also after close.
     """
 
     joints: tuple[JointConfig, ...] = field(default_factory=_james_joints)
@@ -128,6 +130,7 @@ class RobotConfig:
     firmware: str = "auto"
     vel_shift: int = 4
     start_q_deg: tuple[float, ...] = (30.0, -20.0, -30.0, 80.0)  # sigma_min(J) = 0.126 m/rad, docs/model.md
+    position_source_boards: tuple[int, ...] = (11,)
 
     @property
     def q_min(self) -> tuple[float, ...]:
@@ -228,6 +231,9 @@ class CanConfig:
         lookahead_s: position-streaming look-ahead T_look (s): POSITION_MOVE goes to q + qdot*T_look.
         vel_timeout_ms: G2 velocity watchdog SET_VEL_TIMEOUT (ms).
         reply_timeout_s: how long a GET request waits for its reply (s).
+        accel_deg_s2: VELOCITY_MOVE acceleration (board deg/s²): velocity commands and the zero-velocity stop.
+        stop_settle_s: stop: time the zero-velocity command gets to settle before the boards go idle (s).
+        bringup_retries: attempts of each bring-up request before the board is declared silent.
     """
 
     interface: str = "socketcan"
@@ -237,6 +243,9 @@ class CanConfig:
     lookahead_s: float = 0.05
     vel_timeout_ms: int = 50
     reply_timeout_s: float = 0.02
+    accel_deg_s2: float = 200.0
+    stop_settle_s: float = 0.3
+    bringup_retries: int = 3
 
 
 @dataclass(frozen=True)
@@ -338,6 +347,10 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"can.command_mode: must be auto, position or velocity, not {cn.command_mode!r}")
     if cn.lookahead_s <= 0 or cn.reply_timeout_s <= 0 or cn.vel_timeout_ms <= 0:
         raise ConfigError("can.lookahead_s/reply_timeout_s/vel_timeout_ms: must be > 0")
+    if cn.accel_deg_s2 <= 0 or cn.stop_settle_s < 0 or cn.bringup_retries < 1:
+        raise ConfigError("can.accel_deg_s2 must be > 0, can.stop_settle_s >= 0, can.bringup_retries >= 1")
+    if any(not 1 <= b <= 15 for b in r.position_source_boards):
+        raise ConfigError(f"robot.position_source_boards: addresses must be 1..15, not {r.position_source_boards}")
     z = cfg.zenoh
     if z.mode not in ("peer", "client"):
         raise ConfigError(f"zenoh.mode: must be peer or client, not {z.mode!r}")

@@ -1,0 +1,536 @@
+"""The board driver: bring-up, per-tick commands and feedback, stop — James's motor boards over CAN.
+
+Lifecycle (each step blocking, with timeouts, a :class:`BoardError` naming the board when one does not answer)::
+
+    driver = BoardDriver(bus, cfg.robot, cfg.can)
+    driver.bring_up()                    # fingerprint -> configure -> enable (holding the current position)
+    while running:                       # the daemon's fixed-rate loop
+        fb = driver.poll(now)            # non-blocking drain: q (rad), qdot (rad/s), faults, ages
+        driver.command(qdot, q, now)     # one frame per joint
+    driver.close()                       # stop (zero velocity, idle, PWM off) + broadcast mask off
+
+Bring-up, in this order (``docs/safety.md`` explains the choices):
+
+1. **fingerprint** every board with bootloader discovery (class 7, 0xFF) before anything is enabled (G1/G2
+   disable their PWM on it): 4-byte reply = G0 (refused), 5 bytes = G1 or G2; GET_FIRMWARE_VERSION (G2 only,
+   which also acknowledges the CAN protocol version G2 needs before it enables) tells them apart.
+2. **configure** each joint: MIN/MAX_POSITION = Table I mapped to board ticks (a second, firmware-side layer of
+   limits), the PID (P, D, I, ILIM, OFFSET, SCALE, TLIM — TLIM last: the firmware default 0 gives no output),
+   VEL_SHIFT with the generation's length, G2: SET_VEL_TIMEOUT; every value read back with its GET and
+   GET_ERROR_STATUS checked; then the broadcast mask (POSITION, PID_VAL, STATUS, VELOCITY) and the first
+   POSITION broadcast of every board awaited.
+3. **enable**: G1 ENABLE_PWM_PAD then CONTROLLER_RUN; G2 SET_CONTROL_MODE; GET_CONTROL_MODE checked.
+
+Per tick, position streaming sends POSITION_MOVE to ``q + qdot·T_look`` with the matching speed; velocity mode
+sends VELOCITY_MOVE. The default (``command_mode = auto``) is position streaming on G1, which has no velocity
+watchdog, and velocity on G2 (SET_VEL_TIMEOUT armed). The driver reads no clock in :meth:`poll` and
+:meth:`command`: the caller passes ``now``, so feedback ages are deterministic in tests.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from jamesd.can.bus import CanBus
+from jamesd.can.protocol import (
+    Codec,
+    DiscoveryReply,
+    PidBroadcast,
+    PositionBroadcast,
+    Rejected,
+    Reply,
+    StatusBroadcast,
+    VelocityBroadcast,
+    position_move_speed,
+    velocity_move_accel,
+    velocity_move_velocity,
+)
+from jamesd.can.tables import ProtocolTables, load_tables
+from jamesd.config import CanConfig, RobotConfig
+
+__all__ = ["BoardDriver", "BoardError", "BoardInfo", "Feedback", "commands_sent"]
+
+# (setter, getter, value) of one joint's configuration, in the order sent; TLIM last (it releases the output)
+_CONFIG_STEPS: tuple[tuple[str, str, str], ...] = (
+    ("SET_MIN_POSITION", "GET_MIN_POSITION", "min_ticks"),
+    ("SET_MAX_POSITION", "GET_MAX_POSITION", "max_ticks"),
+    ("SET_P_GAIN", "GET_P_GAIN", "kp"),
+    ("SET_D_GAIN", "GET_D_GAIN", "kd"),
+    ("SET_I_GAIN", "GET_I_GAIN", "ki"),
+    ("SET_ILIM_GAIN", "GET_ILIM_GAIN", "ilim"),
+    ("SET_OFFSET", "GET_OFFSET", "offset"),
+    ("SET_SCALE", "GET_SCALE", "scale"),
+    ("SET_TLIM", "GET_TLIM", "tlim"),
+)
+_FEEDBACK_BROADCASTS = ("POSITION", "PID_VAL", "STATUS", "VELOCITY")
+_G1_BOARD_TYPE_2DC = 2
+
+
+def commands_sent(generation: str) -> frozenset[str]:
+    """Names of every command the driver can send to a board of ``generation`` (for coverage checks)."""
+    names = {s for s, _, _ in _CONFIG_STEPS} | {g for _, g, _ in _CONFIG_STEPS}
+    names |= {"GET_ERROR_STATUS", "SET_VEL_SHIFT", "SET_BCAST_POLICY", "GET_CONTROL_MODE", "POSITION_MOVE",
+              "VELOCITY_MOVE"}
+    if generation == "g1":
+        names |= {"ENABLE_PWM_PAD", "CONTROLLER_RUN", "CONTROLLER_IDLE", "DISABLE_PWM_PAD"}
+    else:
+        names |= {"GET_FIRMWARE_VERSION", "SET_VEL_TIMEOUT", "SET_CONTROL_MODE", "STOP_TRAJECTORY"}
+    return frozenset(names)
+
+
+class BoardError(RuntimeError):
+    """A board did not answer, answered wrongly or runs an unsupported firmware; the message names it."""
+
+
+@dataclass(frozen=True)
+class BoardInfo:
+    """What fingerprinting found out about one board.
+
+    Attributes:
+        board: CAN address.
+        generation: ``g1`` or ``g2``.
+        board_type: discovery board type (2 = 2DC, 3 = 4DC, 4 = BLL).
+        version: firmware VERSION (e.g. 0x0112: decouples the first two shoulder joints).
+        build: firmware build number.
+    """
+
+    board: int
+    generation: str
+    board_type: int
+    version: int
+    build: int
+
+
+class Feedback:
+    """The newest state of the boards, preallocated and updated in place by :meth:`BoardDriver.poll`.
+
+    Per joint (daemon order q0..q3): ``q`` (model angle, rad), ``qdot`` (rad/s, from VELOCITY broadcasts),
+    ``ticks`` (raw encoder), ``pid`` (PID output, PWM counts, ±1333 = 100 %), ``fault`` (STATUS axis fault bits,
+    facts §4), ``mode`` (G2 STATUS control mode, -1 when unknown).
+    Per board (``boards`` order): ``last_rx`` / ``last_position`` (caller's clock at the newest frame / POSITION,
+    -inf before the first), ``age_s`` / ``position_age_s`` (``now`` minus those, updated by poll),
+    ``can_status`` and ``board_status`` (STATUS bytes).
+    ``frames`` / ``rejected`` count decoded and rejected frames; ``overflows`` the boards' OVERFLOW broadcasts.
+    """
+
+    def __init__(self, n_joints: int, boards: tuple[int, ...]) -> None:
+        self.boards = boards
+        self.q = np.zeros(n_joints)
+        self.qdot = np.zeros(n_joints)
+        self.ticks = np.zeros(n_joints, dtype=np.int64)
+        self.pid = np.zeros(n_joints, dtype=np.int64)
+        self.fault = np.zeros(n_joints, dtype=np.int64)
+        self.mode = np.full(n_joints, -1, dtype=np.int64)
+        nb = len(boards)
+        self.last_rx = np.full(nb, -math.inf)
+        self.last_position = np.full(nb, -math.inf)
+        self.age_s = np.full(nb, math.inf)
+        self.position_age_s = np.full(nb, math.inf)
+        self.can_status = np.zeros(nb, dtype=np.int64)
+        self.board_status = np.zeros(nb, dtype=np.int64)
+        self.frames = 0
+        self.rejected = 0
+        self.overflows = 0
+
+    @property
+    def any_fault(self) -> bool:
+        """A board reports an axis fault, a CAN error (bus-off, overruns) or a main-loop overrun."""
+        return bool(self.fault.any() or self.can_status.any() or self.board_status.any())
+
+    @property
+    def have_positions(self) -> bool:
+        """Every board has sent at least one POSITION broadcast."""
+        return bool(np.isfinite(self.last_position).all())
+
+
+class BoardDriver:
+    """James's boards on one CAN bus: bring-up, per-tick commands, feedback, stop.
+
+    Args:
+        bus: the open bus (:func:`jamesd.can.bus.open_bus`).
+        robot: the robot configuration (board map, encoders, zeros, sign/offset, limits, PIDs, firmware).
+        can_cfg: command mode, look-ahead, timeouts, G2 velocity watchdog.
+        tables: protocol tables (default: the packaged james_mc.toml).
+        clock: monotonic clock (s) for the blocking bring-up and stop only; poll/command take ``now``.
+
+    Attributes:
+        feedback: the :class:`Feedback` that :meth:`poll` updates.
+        info: per-board :class:`BoardInfo` after fingerprinting.
+        generation: ``g1``/``g2`` after fingerprinting.
+        mode: ``position`` or ``velocity`` after fingerprinting.
+        enabled: the boards are enabled (between :meth:`enable` and :meth:`stop`).
+        bad_commands: joints commanded with a non-finite value (held instead).
+    """
+
+    def __init__(self, bus: CanBus, robot: RobotConfig, can_cfg: CanConfig, tables: ProtocolTables | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus = bus
+        self.robot = robot
+        self.cfg = can_cfg
+        self.tables = tables or load_tables()
+        self.clock = clock
+        self.boards: tuple[int, ...] = robot.boards
+        self._board_index = {b: i for i, b in enumerate(self.boards)}
+        n = len(robot.joints)
+        # per joint: ticks = a * q_rad + b  (ticks = (sign*q_deg + offset + zero) * encoder)
+        self._a = np.array([j.sign * j.encoder * 180.0 / math.pi for j in robot.joints])
+        self._b = np.array([(j.offset + j.zero) * j.encoder for j in robot.joints])
+        self._enc = np.array([j.encoder for j in robot.joints])
+        self._joint_at: dict[tuple[int, int], int] = {(j.board, j.channel): i for i, j in enumerate(robot.joints)}
+        lim = [sorted((j.ticks(j.q_min), j.ticks(j.q_max))) for j in robot.joints]
+        self._min_ticks = [math.ceil(lo) for lo, _ in lim]    # rounded inward: never wider than Table I
+        self._max_ticks = [math.floor(hi) for _, hi in lim]
+        self._targets = [(j.board, j.channel) for j in robot.joints]
+        self.feedback = Feedback(n, self.boards)
+        self.info: dict[int, BoardInfo] = {}
+        self.generation = ""
+        self.mode = ""
+        self.enabled = False
+        self.bad_commands = 0
+        self.last_command_time = -math.inf
+        self._probe = Codec("g2", robot.pc_address, boards=self.boards, tables=self.tables)
+        self.codec = self._probe
+        self._replies: dict[tuple[int, int], Reply] = {}
+        self._vel_per_s = 1000.0
+        self._acc_ticks = self._enc * can_cfg.accel_deg_s2
+
+    # ---------------------------------------------------------------------------------------------------------
+    # bring-up
+
+    def bring_up(self) -> dict[int, BoardInfo]:
+        """Fingerprint, configure and enable every board (blocking).
+
+        Raises:
+            BoardError: a step failed; joints already enabled have been stopped again (idle, PWM off).
+        """
+        try:
+            info = self.fingerprint()
+            self.configure()
+            self.enable()
+        except BoardError:
+            with contextlib.suppress(BoardError):  # the original error says more than a failed stop
+                self.stop()
+            raise
+        return info
+
+    def fingerprint(self) -> dict[int, BoardInfo]:
+        """Identify each board's firmware generation with bootloader discovery, before anything is enabled.
+
+        Raises:
+            BoardError: a board is silent, runs G0 or an unknown firmware, is not what ``robot.firmware`` says,
+                or the boards disagree.
+        """
+        for b in self.boards:
+            reply = self._discover(b)
+            if reply.is_g0:
+                raise BoardError(f"board {b} runs G0 firmware (controllerRm1, VERSION 0x{reply.version:04X}, "
+                                 "4-byte discovery reply): jamesd drives only G1 (controller2Dc) and G2 (MC4)")
+            gen = self._probe_generation(b)
+            if gen == "g1" and reply.board_type != _G1_BOARD_TYPE_2DC:
+                raise BoardError(f"board {b} is a G1 board of type {reply.board_type} "
+                                 f"({self.tables.board_types.get(reply.board_type, 'unknown')}), not 2DC: jamesd's "
+                                 "G1 tables are controller2Dc's (e.g. SET_VEL_SHIFT length 2)")
+            if self.robot.firmware != "auto" and gen != self.robot.firmware:
+                raise BoardError(f"board {b} runs {gen} firmware but robot.firmware = {self.robot.firmware!r}")
+            self.info[b] = BoardInfo(b, gen, reply.board_type, reply.version, reply.build)
+        gens = {i.generation for i in self.info.values()}
+        if len(gens) != 1:
+            raise BoardError("the boards run different firmware generations: "
+                             + ", ".join(f"board {i.board} {i.generation}" for i in self.info.values()))
+        self._set_generation(gens.pop())
+        return dict(self.info)
+
+    def _discover(self, board: int) -> DiscoveryReply:
+        for _ in range(self.cfg.bringup_retries):
+            self._send(self._probe.discovery(board))
+            got = self._wait(lambda m: isinstance(m, DiscoveryReply) and m.board == board, self.cfg.reply_timeout_s)
+            if got is not None:
+                assert isinstance(got, DiscoveryReply)
+                return got
+        raise BoardError(f"board {board} did not answer bootloader discovery (class 7, 0xFF) in "
+                         f"{self.cfg.bringup_retries} x {self.cfg.reply_timeout_s * 1e3:.0f} ms: is it powered, on "
+                         f"this bus ({self.bus.channel_name}) and at address {board}?")
+
+    def _probe_generation(self, board: int) -> str:
+        """G2 answers GET_FIRMWARE_VERSION (and records the protocol acknowledgement it needs); G1 ignores it."""
+        g2 = self.tables.generation("g2")
+        assert g2.can_protocol is not None
+        major, minor = g2.can_protocol
+        self._send(self._probe.encode("GET_FIRMWARE_VERSION", board, 0, major, minor))
+        spec = g2.command("GET_FIRMWARE_VERSION")
+        got = self._wait_reply(board, spec.code, self.cfg.reply_timeout_s)
+        if got is None:
+            return "g1"
+        if not got.value("ack"):
+            raise BoardError(f"board {board} (G2) speaks CAN protocol {got.value('protocol_major')}."
+                             f"{got.value('protocol_minor')} and does not acknowledge jamesd's {major}.{minor}")
+        return "g2"
+
+    def _set_generation(self, gen: str) -> None:
+        self.generation = gen
+        self.codec = Codec(gen, self.robot.pc_address, boards=self.boards, tables=self.tables)
+        g = self.codec.gen
+        mode = self.cfg.command_mode
+        if mode == "auto":
+            mode = "velocity" if g.velocity_watchdog else "position"
+        if mode == "velocity" and not g.velocity_watchdog:
+            raise BoardError(f"can.command_mode = velocity refused: {gen} firmware ({g.firmware}) has no velocity "
+                             "watchdog, a dead daemon would leave the arm moving (docs/safety.md); use position")
+        if gen == "g2" and not 1 <= self.cfg.vel_timeout_ms <= 255:
+            raise BoardError(f"can.vel_timeout_ms = {self.cfg.vel_timeout_ms}: G2 stores SET_VEL_TIMEOUT in a byte, "
+                             "use 1..255 ms")
+        self.mode = mode
+        self._vel_per_s = g.velocity_broadcast_per_s
+
+    def configure(self) -> None:
+        """Limits, PID, velocity shift (and G2 watchdog) per joint, each read back; then the broadcast mask."""
+        self._need_generation()
+        before = {i: self._get(i, "GET_ERROR_STATUS").value("error") for i in range(len(self._targets))}
+        for i, j in enumerate(self.robot.joints):
+            board, ch = self._targets[i]
+            values = {"min_ticks": self._min_ticks[i], "max_ticks": self._max_ticks[i], "kp": j.pid.kp,
+                      "kd": j.pid.kd, "ki": j.pid.ki, "ilim": j.pid.ilim, "offset": j.pid.offset,
+                      "scale": j.pid.scale, "tlim": j.pid.tlim}
+            for setter, _, key in _CONFIG_STEPS:
+                self._send(self.codec.encode(setter, board, ch, values[key]))
+            self._send(self.codec.encode("SET_VEL_SHIFT", board, ch, self.robot.vel_shift))
+            if self.generation == "g2":
+                self._send(self.codec.encode("SET_VEL_TIMEOUT", board, ch, self.cfg.vel_timeout_ms))
+            for _, getter, key in _CONFIG_STEPS:
+                got = self._get(i, getter).values[0]
+                if got != values[key]:
+                    raise BoardError(f"board {board} channel {ch} ({j.name}): {getter} reads {got}, "
+                                     f"{values[key]} was sent")
+            err = self._get(i, "GET_ERROR_STATUS").value("error")
+            if err and err != before[i]:
+                name = next((k for k, v in self.tables.error_codes.items() if v == err), str(err))
+                raise BoardError(f"board {board} channel {ch} ({j.name}) reports error {name} after "
+                                 "configuration (FORMAT = a frame length it does not accept: firmware mismatch?)")
+        mask = self.codec.gen.mask(*_FEEDBACK_BROADCASTS)
+        for b in self.boards:
+            self._send(self.codec.encode("SET_BCAST_POLICY", b, 0, mask))
+        self._await_positions()
+
+    def _await_positions(self) -> None:
+        fb = self.feedback
+        fb.last_position[:] = -math.inf
+        timeout = max(self.cfg.reply_timeout_s, 20 * self.codec.gen.broadcast_period_ms * 1e-3)
+        self._wait(lambda m: fb.have_positions, timeout)
+        silent = [b for b, t in zip(self.boards, fb.last_position, strict=True) if not math.isfinite(t)]
+        if silent:
+            raise BoardError(f"board(s) {', '.join(map(str, silent))} send no POSITION broadcast within "
+                             f"{timeout * 1e3:.0f} ms of SET_BCAST_POLICY")
+
+    def enable(self) -> None:
+        """Enable every joint holding its current position; GET_CONTROL_MODE checks it."""
+        self._need_generation()
+        modes = self.codec.gen.control_modes
+        want = modes["POSITION"] if self.generation == "g1" or self.mode == "position" else modes["VELOCITY"]
+        for i, (board, ch) in enumerate(self._targets):
+            if self.generation == "g1":
+                self._send(self.codec.encode("ENABLE_PWM_PAD", board, ch))
+                self._send(self.codec.encode("CONTROLLER_RUN", board, ch))
+            else:
+                self._send(self.codec.encode("SET_CONTROL_MODE", board, ch, want))
+            self.enabled = True  # from the first frame on: stop() must undo a partial enable
+            got = self._get(i, "GET_CONTROL_MODE").value("mode")
+            if got != want:
+                hint = (" (G2 hwFault: PIDs not all set, joint not calibrated or protocol not acknowledged)"
+                        if self.generation == "g2" and got == modes.get("HW_FAULT") else "")
+                raise BoardError(f"board {board} channel {ch} ({self.robot.joints[i].name}): control mode "
+                                 f"{self.codec.gen.mode_name(got)} after enabling, expected "
+                                 f"{self.codec.gen.mode_name(want)}{hint}")
+
+    # ---------------------------------------------------------------------------------------------------------
+    # per tick
+
+    def poll(self, now: float) -> Feedback:
+        """Drain every received frame (non-blocking) into :attr:`feedback`; ages are relative to ``now`` (s)."""
+        recv = self.bus.recv
+        while (msg := recv(0.0)) is not None:
+            self._handle(msg, now)
+        fb = self.feedback
+        np.subtract(now, fb.last_rx, out=fb.age_s)
+        np.subtract(now, fb.last_position, out=fb.position_age_s)
+        return fb
+
+    def command(self, qdot: np.ndarray, q: np.ndarray, now: float) -> int:
+        """Send each joint's command: ``q`` (model rad) and ``qdot`` (rad/s), already limited by the safety layer.
+
+        Position streaming: POSITION_MOVE to ``q + qdot·T_look`` at ``max(|qdot|, |target − measured|/T_look)``;
+        velocity mode: VELOCITY_MOVE ``qdot``. A non-finite joint value holds that joint (counted in
+        :attr:`bad_commands`). Returns the number of frames the bus accepted.
+        """
+        if not self.enabled:
+            return 0
+        sent = 0
+        look = self.cfg.lookahead_s
+        a, b = self._a, self._b
+        measured = self.feedback.ticks
+        shift = self.robot.vel_shift
+        codec = self.codec
+        send = self.bus.send
+        for i, (board, ch) in enumerate(self._targets):
+            qi, vi = float(q[i]), float(qdot[i])
+            if not (math.isfinite(qi) and math.isfinite(vi)):
+                self.bad_commands += 1
+                qi, vi = (float(measured[i]) - b[i]) / a[i], 0.0
+            if self.mode == "position":
+                target = a[i] * (qi + vi * look) + b[i]
+                target = min(max(target, self._min_ticks[i]), self._max_ticks[i])
+                speed = max(abs(vi * a[i]), abs(target - measured[i]) / look)
+                msg = codec.position_move(board, ch, target, position_move_speed(speed))
+            else:
+                msg = codec.velocity_move(board, ch, velocity_move_velocity(vi * a[i], shift),
+                                          velocity_move_accel(self._acc_ticks[i], shift))
+            sent += send(msg)
+        self.last_command_time = now
+        return sent
+
+    def halt(self) -> None:
+        """Zero velocity on every joint, staying enabled (G1 VELOCITY_MOVE 0, G2 STOP_TRAJECTORY)."""
+        if not self.enabled:
+            return
+        shift = self.robot.vel_shift
+        for i, (board, ch) in enumerate(self._targets):
+            if self.generation == "g1":
+                self._send(self.codec.velocity_move(board, ch, 0, velocity_move_accel(self._acc_ticks[i], shift)))
+            else:
+                self._send(self.codec.encode("STOP_TRAJECTORY", board, ch))
+
+    def stop(self) -> None:
+        """Zero velocity, let it settle (``can.stop_settle_s``), then idle and PWM off on every joint."""
+        if not self.enabled:
+            return
+        self.halt()
+        self._wait(lambda m: False, self.cfg.stop_settle_s)
+        idle = self.codec.gen.control_modes["IDLE"]
+        for board, ch in self._targets:
+            if self.generation == "g1":
+                self._send(self.codec.encode("CONTROLLER_IDLE", board, ch))
+                self._send(self.codec.encode("DISABLE_PWM_PAD", board, ch))
+            else:  # G2: DISABLE_PWM_PAD is obsolete; SET_CONTROL_MODE idle turns the PWM off
+                self._send(self.codec.encode("SET_CONTROL_MODE", board, ch, idle))
+        self.enabled = False
+
+    def close(self) -> None:
+        """Stop if enabled, then broadcast mask 0 (``robot.position_source_boards`` keep POSITION). Idempotent."""
+        self.stop()
+        if not self.generation:
+            return
+        for b in self.boards:
+            keep = self.codec.gen.mask("POSITION") if b in self.robot.position_source_boards else 0
+            self._send(self.codec.encode("SET_BCAST_POLICY", b, 0, keep))
+        self.generation = ""
+
+    # ---------------------------------------------------------------------------------------------------------
+    # requests
+
+    def request(self, name: str, joint: int, *values: int, timeout: float | None = None) -> Reply:
+        """Send GET-type command ``name`` to joint ``joint``'s board channel and wait for its reply (blocking).
+
+        Raises:
+            BoardError: no reply within ``timeout`` (default ``can.reply_timeout_s``) x ``can.bringup_retries``.
+        """
+        self._need_generation()
+        return self._get(joint, name, *values, timeout=timeout)
+
+    def _get(self, joint: int, name: str, *values: int, timeout: float | None = None) -> Reply:
+        board, ch = self._targets[joint]
+        spec = self.codec.gen.command(name)
+        data0 = spec.code | (self.tables.axis_bit if ch else 0)
+        t = self.cfg.reply_timeout_s if timeout is None else timeout
+        for _ in range(self.cfg.bringup_retries):
+            self._replies.pop((board, data0), None)
+            self._send(self.codec.encode(name, board, ch, *values))
+            got = self._wait_reply(board, data0, t)
+            if got is not None:
+                return got
+        raise BoardError(f"board {board} channel {ch} ({self.robot.joints[joint].name}) did not answer {name} in "
+                         f"{self.cfg.bringup_retries} x {t * 1e3:.0f} ms")
+
+    def _wait_reply(self, board: int, data0: int, timeout: float) -> Reply | None:
+        key = (board, data0)
+        self._wait(lambda m: key in self._replies, timeout)
+        return self._replies.pop(key, None)
+
+    def _wait(self, done: Callable[[object], bool], timeout: float) -> object | None:
+        """Receive and handle frames until ``done(decoded)`` or ``timeout`` s; returns the frame that did it."""
+        deadline = self.clock() + timeout
+        while True:
+            remaining = deadline - self.clock()
+            if remaining <= 0:
+                return None
+            msg = self.bus.recv(remaining)
+            if msg is None:
+                continue
+            decoded = self._handle(msg, self.clock())
+            if done(decoded):
+                return decoded
+
+    def _send(self, msg: can.Message) -> None:
+        if not self.bus.send(msg, timeout=self.cfg.reply_timeout_s):
+            raise BoardError(f"the CAN interface refused a frame ({self.bus.last_error}): bus-off or disconnected?")
+
+    def _need_generation(self) -> None:
+        if not self.generation:
+            raise BoardError("fingerprint() must run first: the boards' firmware generation is unknown")
+
+    # ---------------------------------------------------------------------------------------------------------
+    # frame handling (hot path)
+
+    def _handle(self, msg: can.Message, now: float) -> object:
+        m = self.codec.decode(msg)
+        fb = self.feedback
+        if type(m) is Rejected:
+            fb.rejected += 1
+            return m
+        fb.frames += 1
+        board = m[0]  # every decoded type but Rejected/BootloaderRequest starts with the board
+        bi = self._board_index.get(board) if isinstance(board, int) else None
+        if bi is not None:
+            fb.last_rx[bi] = now
+        tm = type(m)
+        if tm is PositionBroadcast:
+            self._axis(board, 0, m.ticks0)
+            self._axis(board, 1, m.ticks1)
+            if bi is not None:
+                fb.last_position[bi] = now
+        elif tm is VelocityBroadcast:
+            for ch, v in ((0, m.speed0), (1, m.speed1)):
+                i = self._joint_at.get((board, ch))
+                if i is not None:
+                    fb.qdot[i] = v * self._vel_per_s / self._a[i]
+        elif tm is StatusBroadcast:
+            if bi is not None:
+                fb.can_status[bi] = m.can_status
+                fb.board_status[bi] = m.board_status
+            for ch, f, mode in ((0, m.fault0, m.mode0), (1, m.fault1, m.mode1)):
+                i = self._joint_at.get((board, ch))
+                if i is not None:
+                    fb.fault[i] = f
+                    fb.mode[i] = -1 if mode is None else mode
+        elif tm is PidBroadcast:
+            for ch, p in ((0, m.pid0), (1, m.pid1)):
+                i = self._joint_at.get((board, ch))
+                if i is not None:
+                    fb.pid[i] = p
+        elif tm is Reply:
+            self._replies[(m.board, m.data0)] = m
+        elif getattr(m, "name", None) == "OVERFLOW":
+            fb.overflows += 1
+        return m
+
+    def _axis(self, board: int, ch: int, ticks: int) -> None:
+        i = self._joint_at.get((board, ch))
+        if i is not None:
+            fb = self.feedback
+            fb.ticks[i] = ticks
+            fb.q[i] = (ticks - self._b[i]) / self._a[i]

@@ -1,0 +1,393 @@
+"""The board driver against a scripted peer on the python-can virtual bus: the exact bring-up / command / stop frame
+sequence for G1 and G2, feedback, and the refusals (silent board, G0, read-back mismatch, format error).
+
+The peer parses frames by hand (struct, facts §2/§4 numbers), independently of jamesd's codec; the expected frame
+sequences are written from the issue's bring-up order and the robot configuration."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import struct
+import threading
+from collections.abc import Iterator
+
+import can
+import numpy as np
+import pytest
+
+from jamesd.can.boards import BoardDriver, BoardError, commands_sent
+from jamesd.can.bus import CanBus
+from jamesd.can.protocol import Codec, Command
+from jamesd.config import CanConfig, RobotConfig
+
+_channels = itertools.count()
+
+# setter code -> (struct format, firmware default) ; getter = setter + 1
+SETTERS = {64: ("i", -5000), 66: ("i", 5000), 30: ("h", 10), 32: ("h", 40), 34: ("h", 0), 36: ("h", 0x7FFF),
+           38: ("h", 0), 40: ("h", 3), 42: ("h", 0)}
+START_TICKS = {11: (-60000, 120000), 12: (40000, -200000)}  # inside Table I
+
+
+class ScriptedBoards:
+    """Boards 11 and 12 as a script: discovery, setters stored, GETs answered, mask -> one POSITION broadcast."""
+
+    def __init__(self, channel: str, gen: str = "g1", silent: tuple[int, ...] = (), g0: bool = False,
+                 ignore: tuple[int, ...] = (), vel_shift_len: int | None = None) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.gen, self.silent, self.g0, self.ignore = gen, silent, g0, ignore
+        self.vel_shift_len = vel_shift_len or (2 if gen == "g1" else 3)
+        self.log: list[tuple[int, bytes]] = []
+        self.values: dict[tuple[int, int, int], int] = {}
+        self.mode: dict[tuple[int, int], int] = {}
+        self.error: dict[tuple[int, int], int] = {}
+        self.mask: dict[int, int] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.005)
+            if msg is not None:
+                self._handle(msg.arbitration_id, bytes(msg.data))
+
+    def _send(self, aid: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
+
+    def _handle(self, aid: int, d: bytes) -> None:
+        self.log.append((aid, d))
+        cls, src, dst = aid >> 8, (aid >> 4) & 0xF, aid & 0xF
+        if dst not in (11, 12) or dst in self.silent:
+            return
+        if cls == 7 and d == b"\xff":
+            version = {11: 0x0112, 12: 0x0113}[dst] if self.gen == "g1" else 0x0150
+            reply = bytes([0xFF, 0, version >> 8, version & 0xFF]) if self.g0 else bytes(
+                [0xFF, 2, version >> 8, version & 0xFF, 9])
+            self._send(0x700 | dst << 4 | src, reply)
+            return
+        if cls != 0 or not d:
+            return
+        code, ch = d[0] & 0x7F, d[0] >> 7
+        key = (dst, ch)
+        reply_id = dst << 4 | src
+        if code in SETTERS and code not in self.ignore:
+            fmt = "<" + SETTERS[code][0]
+            if len(d) == 1 + struct.calcsize(fmt):
+                self.values[(dst, ch, code)] = struct.unpack_from(fmt, d, 1)[0]
+            else:
+                self.error[key] = 3
+        elif code - 1 in SETTERS and len(d) == 1:
+            fmt, default = SETTERS[code - 1]
+            self._send(reply_id, d[:1] + struct.pack("<" + fmt, self.values.get((dst, ch, code - 1), default)))
+        elif code == 60:
+            self._send(reply_id, d[:1] + bytes([0, self.error.get(key, 0)]))
+        elif code == 74 and len(d) != self.vel_shift_len:  # frame length the board accepts
+            self.error[key] = 3
+        elif code == 91 and self.gen == "g2":
+            self._send(reply_id, d[:1] + bytes([2, 1, 0x50, 48, 1, 1, int(d[1:3] == b"\x01\x01")]))
+        elif code == 73:
+            self.mask[dst] = struct.unpack_from("<I", d, 1)[0]
+            if self.mask[dst] & 0x01:
+                self._send(0x100 | dst << 4 | 1, struct.pack("<ii", *START_TICKS[dst]))
+        elif code == 1 and self.gen == "g1":
+            self.mode[key] = 1
+        elif code == 2 and self.gen == "g1":
+            self.mode[key] = 0
+        elif code == 9 and self.gen == "g2":
+            self.mode[key] = d[1]
+        elif code == 7:
+            mode = self.mode.get(key, 0)
+            self._send(reply_id, d[:1] + (bytes([mode]) if self.gen == "g1" else bytes([mode, 0])))
+
+    def broadcast(self, aid: int, data: bytes) -> None:
+        """Send a frame as a board would (from the test thread)."""
+        self._send(aid, data)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def channel() -> str:
+    return f"boards-{next(_channels)}"
+
+
+def _driver(channel: str, **can_kw: object) -> tuple[BoardDriver, CanBus]:
+    bus = CanBus(can.Bus(interface="virtual", channel=channel))
+    cfg = CanConfig(interface="virtual", channel=channel, stop_settle_s=0.01, **can_kw)  # type: ignore[arg-type]
+    return BoardDriver(bus, RobotConfig(), cfg), bus
+
+
+@pytest.fixture
+def peer_factory(channel: str) -> Iterator:
+    peers: list[ScriptedBoards] = []
+
+    def make(**kw: object) -> ScriptedBoards:
+        p = ScriptedBoards(channel, **kw)  # type: ignore[arg-type]
+        peers.append(p)
+        return p
+
+    yield make
+    for p in peers:
+        p.close()
+
+
+def _wait_log(peer: ScriptedBoards, n: int) -> list[tuple[int, bytes]]:
+    for _ in range(400):
+        if len(peer.log) >= n:
+            break
+        threading.Event().wait(0.005)
+    return list(peer.log)
+
+
+def _f(aid: int, *parts: bytes | int) -> tuple[int, bytes]:
+    out = b""
+    for p in parts:
+        out += bytes([p]) if isinstance(p, int) else p
+    return (aid, out)
+
+
+def _limits(robot: RobotConfig) -> list[tuple[int, int]]:
+    out = []
+    for j in robot.joints:
+        ends = sorted(((j.sign * q + j.offset) + j.zero) * j.encoder for q in (j.q_min, j.q_max))
+        out.append((math.ceil(ends[0]), math.floor(ends[1])))
+    return out
+
+
+def _expected_bring_up(gen: str) -> list[tuple[int, bytes]]:
+    robot = RobotConfig()
+    ids = {11: 0x00B, 12: 0x00C}
+    seq: list[tuple[int, bytes]] = []
+    for b in (11, 12):
+        seq.append(_f(0x700 | b, 0xFF))                     # discovery, before anything is enabled
+        seq.append(_f(ids[b], 91, 1, 1))                    # GET_FIRMWARE_VERSION probe (G2 answers)
+    axis = [(j.board, 0x80 if j.channel else 0) for j in robot.joints]
+    for b, ax in axis:
+        seq.append(_f(ids[b], 60 | ax))                     # GET_ERROR_STATUS before configuring
+    for i, j in enumerate(robot.joints):
+        b, ax = axis[i]
+        lo, hi = _limits(robot)[i]
+        p = j.pid
+        vals = [(64, "i", lo), (66, "i", hi), (30, "h", p.kp), (32, "h", p.kd), (34, "h", p.ki), (36, "h", p.ilim),
+                (38, "h", p.offset), (40, "h", p.scale), (42, "h", p.tlim)]
+        for code, fmt, v in vals:
+            seq.append(_f(ids[b], code | ax, struct.pack("<" + fmt, v)))
+        seq.append(_f(ids[b], 74 | ax, struct.pack("<B" if gen == "g1" else "<h", 4)))   # SET_VEL_SHIFT
+        if gen == "g2":
+            seq.append(_f(ids[b], 86 | ax, struct.pack("<h", 50)))                      # SET_VEL_TIMEOUT
+        for code, _, _ in vals:
+            seq.append(_f(ids[b], (code + 1) | ax))                                     # read back
+        seq.append(_f(ids[b], 60 | ax))
+    for b in (11, 12):
+        seq.append(_f(ids[b], 73, struct.pack("<I", 0x47)))  # POSITION|PID_VAL|STATUS|VELOCITY
+    for b, ax in axis:
+        if gen == "g1":
+            seq += [_f(ids[b], 5 | ax), _f(ids[b], 1 | ax)]  # ENABLE_PWM_PAD, CONTROLLER_RUN
+        else:
+            seq.append(_f(ids[b], 9 | ax, 2))                # SET_CONTROL_MODE velocity (auto on G2)
+        seq.append(_f(ids[b], 7 | ax))                       # GET_CONTROL_MODE
+    return seq
+
+
+def _expected_stop(gen: str) -> list[tuple[int, bytes]]:
+    robot = RobotConfig()
+    ids = {11: 0x00B, 12: 0x00C}
+    seq = []
+    for j in robot.joints:
+        ax = 0x80 if j.channel else 0
+        if gen == "g1":
+            acc = max(1, round(j.encoder * 200.0 * 16 / 1e6))
+            seq.append(_f(ids[j.board], 28 | ax, struct.pack("<hh", 0, acc)))
+        else:
+            seq.append(_f(ids[j.board], 46 | ax))
+    for j in robot.joints:
+        ax = 0x80 if j.channel else 0
+        if gen == "g1":
+            seq += [_f(ids[j.board], 2 | ax), _f(ids[j.board], 6 | ax)]
+        else:
+            seq.append(_f(ids[j.board], 9 | ax, 0))
+    seq += [_f(0x00B, 73, struct.pack("<I", 0x01)), _f(0x00C, 73, struct.pack("<I", 0))]
+    return seq
+
+
+def test_g1_bring_up_command_stop_exact_frame_sequence(channel: str, peer_factory) -> None:
+    peer = peer_factory(gen="g1")
+    driver, bus = _driver(channel)
+    info = driver.bring_up()
+    assert {b: (i.generation, i.version) for b, i in info.items()} == {11: ("g1", 0x0112), 12: ("g1", 0x0113)}
+    assert driver.mode == "position" and driver.enabled
+    expected = _expected_bring_up("g1")
+    assert _wait_log(peer, len(expected)) == expected
+
+    # feedback: positions from the scripted broadcast on SET_BCAST_POLICY, in model radians
+    robot = RobotConfig()
+    fb = driver.poll(now=10.0)
+    ticks = [START_TICKS[j.board][j.channel] for j in robot.joints]
+    want_q = [math.radians(j.q_from_ticks(t)) for j, t in zip(robot.joints, ticks, strict=True)]
+    np.testing.assert_allclose(fb.q, want_q, atol=1e-12)
+
+    # one tick of position streaming: POSITION_MOVE to q + qdot*T_look at the matching speed
+    q = np.array(want_q) + np.radians([1.0, -1.0, 0.5, 0.0])
+    qdot = np.radians([10.0, -5.0, 25.0, 0.0])
+    n_before = len(peer.log)
+    assert driver.command(qdot, q, now=10.01) == 4
+    got = _wait_log(peer, n_before + 4)[n_before:]
+    look = 0.05
+    for (aid, data), j, qi, vi, t0 in zip(got, robot.joints, q, qdot, ticks, strict=True):
+        target = j.ticks(math.degrees(qi + vi * look))
+        speed_ticks = max(abs(math.degrees(vi)) * j.encoder, abs(target - t0) / look)
+        lo, hi = sorted((j.ticks(j.q_min), j.ticks(j.q_max)))
+        assert lo <= target <= hi
+        assert aid == {11: 0x00B, 12: 0x00C}[j.board]
+        assert data == bytes([27 | (0x80 if j.channel else 0)]) + struct.pack(
+            "<ih", round(target), max(1, round(speed_ticks / 10)))
+    # stop and close: zero velocity, idle, PWM off, masks (board 11 keeps POSITION for board 12's decoupling)
+    n_before = len(peer.log)
+    driver.close()
+    stop = _expected_stop("g1")
+    assert _wait_log(peer, n_before + len(stop))[n_before:] == stop
+    assert not driver.enabled
+    driver.close()  # idempotent: nothing more is sent
+    assert len(_wait_log(peer, n_before + len(stop))) == n_before + len(stop)
+    decoded = [Codec("g1").decode(can.Message(arbitration_id=a, data=d, is_extended_id=False))
+               for a, d in peer.log if a >> 8 == 0]
+    probes = [m for m in decoded if not isinstance(m, Command)]
+    assert [m.data[0] for m in probes] == [91, 91]  # the generation probe GET_FIRMWARE_VERSION (G2 only)
+    assert {m.name for m in decoded if isinstance(m, Command)} <= commands_sent("g1")
+    bus.close()
+
+
+def test_g2_bring_up_velocity_mode_and_stop(channel: str, peer_factory) -> None:
+    peer = peer_factory(gen="g2")
+    driver, bus = _driver(channel)
+    info = driver.bring_up()
+    assert {i.generation for i in info.values()} == {"g2"} and driver.mode == "velocity"
+    expected = _expected_bring_up("g2")
+    assert _wait_log(peer, len(expected)) == expected
+    robot = RobotConfig()
+    qdot = np.radians([10.0, -10.0, 0.0, 25.0])
+    n0 = len(peer.log)
+    driver.poll(1.0)
+    assert driver.command(qdot, driver.feedback.q.copy(), now=1.0) == 4
+    got = _wait_log(peer, n0 + 4)[n0:]
+    for (_aid, data), j, v in zip(got, robot.joints, qdot, strict=True):
+        ticks_s = j.sign * math.degrees(v) * j.encoder
+        acc = max(1, round(j.encoder * 200.0 * 16 / 1e6))
+        assert data == bytes([28 | (0x80 if j.channel else 0)]) + struct.pack("<hh", round(ticks_s * 16 / 1000), acc)
+    n0 = len(peer.log)
+    driver.close()
+    stop = _expected_stop("g2")
+    assert _wait_log(peer, n0 + len(stop))[n0:] == stop
+    sent = {Codec("g2").decode(can.Message(arbitration_id=a, data=d, is_extended_id=False)).name
+            for a, d in peer.log if a >> 8 == 0}
+    assert sent <= commands_sent("g2")
+    bus.close()
+
+
+def test_feedback_velocity_status_pid_ages_and_rejections(channel: str, peer_factory) -> None:
+    peer = peer_factory(gen="g1")
+    driver, bus = _driver(channel)
+    driver.bring_up()
+    driver.poll(5.0)
+    peer.broadcast(0x1B7, struct.pack("<hhhh", 13, -5, 1, 0))           # VELOCITY board 11, ticks/ms
+    peer.broadcast(0x1C3, bytes([0x08, 0, 0, 0, 0x02, 0x01]))           # STATUS board 12: overcurrent axis 0
+    peer.broadcast(0x1B2, struct.pack("<hh", 1333, -17))                # PID_VAL board 11
+    peer.broadcast(0x1B1, bytes(7))                                     # malformed POSITION
+    peer.broadcast(0x1C1, struct.pack("<ii", 40000, -200000))          # POSITION board 12
+    for _ in range(200):
+        fb = driver.poll(6.0)
+        if fb.last_position[1] == 6.0 and fb.rejected:
+            break
+        threading.Event().wait(0.005)
+    robot = RobotConfig()
+    j0, j1 = robot.joints[0], robot.joints[1]
+    assert fb.qdot[0] == pytest.approx(math.radians(13000 / j0.encoder * j0.sign))
+    assert fb.qdot[1] == pytest.approx(math.radians(-5000 / j1.encoder * j1.sign))
+    assert list(fb.fault) == [0, 0, 0x08, 0] and list(fb.can_status) == [0, 0x02] and fb.any_fault
+    assert list(fb.pid[:2]) == [1333, -17]
+    assert fb.rejected == 1 and driver.codec.rejections() == {"WRONG_LENGTH": 1}
+    fb = driver.poll(6.5)
+    assert fb.position_age_s[1] == pytest.approx(0.5) and fb.age_s[0] == pytest.approx(0.5)
+    driver.close()
+    bus.close()
+
+
+def test_non_finite_command_holds_the_joint(channel: str, peer_factory) -> None:
+    peer = peer_factory(gen="g1")
+    driver, bus = _driver(channel)
+    driver.bring_up()
+    driver.poll(1.0)
+    n0 = len(peer.log)
+    driver.command(np.array([np.nan, 0.0, 0.0, 0.0]), driver.feedback.q.copy(), now=1.0)
+    _aid, data = _wait_log(peer, n0 + 1)[n0]
+    assert driver.bad_commands == 1
+    assert struct.unpack_from("<ih", data, 1) == (START_TICKS[11][0], 1)   # hold at the measured position
+    driver.close()
+    bus.close()
+
+
+def test_silent_board_is_named(channel: str, peer_factory) -> None:
+    peer_factory(gen="g1", silent=(12,))
+    driver, bus = _driver(channel)
+    with pytest.raises(BoardError, match=r"board 12 did not answer bootloader discovery"):
+        driver.bring_up()
+    assert not driver.enabled
+    bus.close()
+
+
+def test_g0_firmware_is_refused_before_anything_is_enabled(channel: str, peer_factory) -> None:
+    peer = peer_factory(gen="g1", g0=True)
+    driver, bus = _driver(channel)
+    with pytest.raises(BoardError, match=r"board 11 runs G0 firmware"):
+        driver.bring_up()
+    assert _wait_log(peer, 1) == [(0x70B, b"\xff")]
+    bus.close()
+
+
+def test_read_back_mismatch_is_refused_and_nothing_enabled(channel: str, peer_factory) -> None:
+    peer = peer_factory(gen="g1", ignore=(42,))   # the board drops SET_TLIM: TLIM stays 0 (no output)
+    driver, bus = _driver(channel)
+    with pytest.raises(BoardError, match=r"board 11 channel 0 \(q0\): GET_TLIM reads 0, 1333 was sent"):
+        driver.bring_up()
+    assert not any(d[0] & 0x7F in (1, 5) for a, d in peer.log if a >> 8 == 0)
+    bus.close()
+
+
+def test_format_error_after_configuration_is_refused(channel: str, peer_factory) -> None:
+    peer_factory(gen="g1", vel_shift_len=3)   # a board that wants the len-3 SET_VEL_SHIFT
+    driver, bus = _driver(channel)
+    with pytest.raises(BoardError, match=r"board 11 channel 0 \(q0\) reports error FORMAT"):
+        driver.bring_up()
+    bus.close()
+
+
+def test_velocity_mode_on_g1_is_refused(channel: str, peer_factory) -> None:
+    peer_factory(gen="g1")
+    driver, bus = _driver(channel, command_mode="velocity")
+    with pytest.raises(BoardError, match="no velocity watchdog"):
+        driver.bring_up()
+    bus.close()
+
+
+def test_configured_generation_must_match(channel: str, peer_factory) -> None:
+    peer_factory(gen="g1")
+    bus = CanBus(can.Bus(interface="virtual", channel=channel))
+    robot = dataclasses.replace(RobotConfig(), firmware="g2")
+    driver = BoardDriver(bus, robot, CanConfig(interface="virtual", channel=channel))
+    with pytest.raises(BoardError, match=r"board 11 runs g1 firmware but robot.firmware = 'g2'"):
+        driver.bring_up()
+    bus.close()
+
+
+def test_steps_out_of_order_are_refused() -> None:
+    bus = CanBus(can.Bus(interface="virtual", channel="boards-order"))
+    driver = BoardDriver(bus, RobotConfig(), CanConfig(interface="virtual", channel="boards-order"))
+    with pytest.raises(BoardError, match="fingerprint"):
+        driver.configure()
+    assert driver.command(np.zeros(4), np.zeros(4), 0.0) == 0   # not enabled: nothing sent
+    bus.close()
