@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--can-channel", metavar="CH", help="python-can channel (with --can-interface)")
     ap.add_argument("--firmware", choices=("g1", "g2"), default="g1",
                     help="firmware generation of the emulated boards with --virtual (default g1)")
+    ap.add_argument("--emulator-faults", metavar="SPEC",
+                    help="with --virtual: faults injected into the emulator, e.g. 'silent=12@5,drop=0.01' "
+                         "(see jamesd.emulator.faults)")
     ap.add_argument("--config", metavar="FILE", help="TOML configuration (unknown or invalid keys are rejected)")
     ap.add_argument("--print-config", action="store_true",
                     help="print the resolved configuration as TOML and exit")
@@ -96,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.can_channel is not None and (args.can or args.virtual):
         ap.error("--can-channel goes with --can-interface (use --can IFACE for SocketCAN)")
+    if args.emulator_faults and not args.virtual:
+        ap.error("--emulator-faults goes with --virtual")
     if args.duration is not None and not args.duration > 0:
         ap.error("--duration must be > 0 seconds")
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
@@ -105,13 +110,22 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"jamesd: configuration error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.emulator_faults:
+        from jamesd.emulator.faults import FaultConfig, FaultSpecError
+
+        try:
+            FaultConfig.parse(args.emulator_faults, tuple(j.name for j in cfg.robot.joints))
+        except FaultSpecError as exc:
+            print(f"jamesd: --emulator-faults: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     if args.print_config:
         sys.stdout.write(config_to_toml(cfg))
         return 0
 
     from jamesd.daemon import RunOptions, run
 
-    opts = RunOptions(virtual=args.virtual, emulator_firmware=args.firmware, duration_s=args.duration,
+    opts = RunOptions(virtual=args.virtual, emulator_firmware=args.firmware, emulator_faults=args.emulator_faults,
+                      duration_s=args.duration,
                       record_dir=Path(args.record) if args.record else None,
                       status_out=None if cfg.loop.status_interval_s <= 0 else sys.stdout,
                       argv=tuple(["jamesd", *argv]))

@@ -52,8 +52,11 @@ EXIT_OK = 0
 EXIT_STARTUP = 1
 EXIT_FAULT = 3
 
-BROADCAST_PERIOD_S = 0.005
-"""The boards' broadcast period (5 ms: one frame of each enabled type per 5 × 1 ms slots, facts §4)."""
+# STATUS broadcast bits (facts §4, the PC-side decode): axis byte, CAN byte, board byte
+AXIS_FAULT_BITS = ((0x01, "undervoltage"), (0x02, "overload"), (0x04, "external"), (0x08, "overcurrent"),
+                   (0x10, "hall"), (0x20, "absolute-encoder"), (0x40, "encoder-drift"))
+CAN_BUS_OFF = 0x02
+BOARD_OVER_TEMPERATURE = 0x02
 
 
 class Mode(enum.StrEnum):
@@ -77,6 +80,7 @@ class RunOptions:
     Attributes:
         virtual: run against the in-process emulator on a python-can virtual bus.
         emulator_firmware: the emulated boards' firmware generation (``g1`` or ``g2``) in ``--virtual``.
+        emulator_faults: faults injected into the emulator (jamesd.emulator.faults text form) in ``--virtual``.
         duration_s: stop cleanly after this many seconds of loop (None = until signalled).
         record_dir: write a recording there (see :mod:`jamesd.recorder`).
         status_out: where the once-a-second status line goes (None = nowhere).
@@ -86,6 +90,7 @@ class RunOptions:
 
     virtual: bool = False
     emulator_firmware: str = "g1"
+    emulator_faults: str | None = None
     duration_s: float | None = None
     record_dir: Path | None = None
     status_out: TextIO | None = None
@@ -152,7 +157,6 @@ class Daemon:
         self.planner = ReferencePlanner(self.net, self.period_s, cfg.planner.resync_distance_m)
         # the safety layer bounds the command over the longer of the period and the position look-ahead
         self.safety_dt = max(self.period_s, cfg.can.lookahead_s)
-        self.feedback_timeout_s = cfg.safety.feedback_timeout_periods * BROADCAST_PERIOD_S
 
         if self.opts.record_dir is not None:
             self.recorder = Recorder(self.opts.record_dir, cfg, {
@@ -167,7 +171,7 @@ class Daemon:
         log.info("configured: %s, period %.1f ms, weights %s", self._hw_desc, cfg.loop.period_ms, weights.name)
 
     def _open_hardware(self) -> None:
-        from jamesd.can.boards import BoardDriver, BringUpError
+        from jamesd.can.boards import BoardDriver, BoardError
         from jamesd.can.bus import BusError, open_bus
 
         cfg = self.cfg
@@ -176,13 +180,15 @@ class Daemon:
         if self.opts.virtual:
             import dataclasses
 
+            import can
+
             from jamesd.emulator.emulator import Emulator
 
             can_cfg = dataclasses.replace(cfg.can, interface="virtual", channel=self.opts.virtual_channel)
-            import can
             emu_bus = can.Bus(interface="virtual", channel=self.opts.virtual_channel, receive_own_messages=False)
             self._closers.append(emu_bus.shutdown)
-            self.emulator = Emulator(cfg, emu_bus, firmware=self.opts.emulator_firmware)
+            self.emulator = Emulator(cfg, emu_bus, firmware=self.opts.emulator_firmware,
+                                     faults=self.opts.emulator_faults)
         try:
             self.bus = open_bus(can_cfg, record=rec)
         except BusError as exc:
@@ -190,15 +196,22 @@ class Daemon:
         self._closers.insert(0, self.bus.close)
         self._hw_desc = (f"virtual bus {can_cfg.channel} (emulated {self.opts.emulator_firmware.upper()} boards)"
                          if self.opts.virtual else f"CAN {can_cfg.interface}:{can_cfg.channel}")
-        self.driver = BoardDriver(cfg, self.bus)
+        self.driver = BoardDriver(self.bus, cfg.robot, can_cfg)
         try:
             with self._emulator_running():
-                self.driver.bring_up()
-        except BringUpError as exc:
+                info = self.driver.fingerprint()
+                self.driver.configure()
+        except BoardError as exc:
             raise StartupError(str(exc)) from None
+        self.board_info = info
+        self.feedback_timeout_s = (cfg.safety.feedback_timeout_periods
+                                   * self.driver.codec.gen.broadcast_period_ms * 1e-3)
+        log.info("boards: %s; command mode %s", ", ".join(
+            f"{b}: {i.generation.upper()} type {i.board_type} v0x{i.version:04X} build {i.build}"
+            for b, i in info.items()), self.driver.mode)
 
     def _emulator_running(self) -> Any:
-        """During the blocking bring-up only: the emulator runs in real time in a thread (stopped before the loop)."""
+        """While the driver blocks (bring-up, stop) the emulator runs in real time in a thread; never in the loop."""
         daemon = self
 
         class _Ctx:
@@ -207,7 +220,7 @@ class Daemon:
                     return
                 self.stop = threading.Event()
                 self.thread = threading.Thread(target=daemon.emulator.run, args=(self.stop,), daemon=True,
-                                               name="emulator-bringup")
+                                               name="emulator-blocking")
                 self.thread.start()
 
             def __exit__(self, *exc: object) -> None:
@@ -228,9 +241,14 @@ class Daemon:
 
     def activate(self) -> None:
         """inactive → active: enable the motors holding their position, reset the planner and CLIK."""
-        with self._emulator_running():
-            self.driver.enable()
-            fb = self.driver.poll(time.monotonic())
+        from jamesd.can.boards import BoardError
+
+        try:
+            with self._emulator_running():
+                self.driver.enable()
+                fb = self.driver.poll(time.monotonic())
+        except BoardError as exc:
+            raise StartupError(str(exc)) from None
         self._q_hold = np.array(fb.q, dtype=float)
         if not np.all(np.isfinite(self._q_hold)):
             raise StartupError(f"non-finite joint angles after enabling the boards: {fb.q}")
@@ -279,10 +297,9 @@ class Daemon:
         self.notifier.stopping()
         if self.driver is not None:
             try:
-                self.driver.stop()
-                self._advance_emulator(0.02)
-                self.driver.close()
-                self._advance_emulator(0.01)
+                with self._emulator_running():
+                    self.driver.close()  # zero velocity, settle, idle, PWM off, broadcast mask off
+                    time.sleep(0.01)  # let the emulated boards take the last frames in
             except Exception:  # the bus may be gone (unplugged adapter): closing must still finish
                 log.exception("stopping the boards failed")
         was_fault = self.mode == Mode.FAULT
@@ -325,6 +342,7 @@ class Daemon:
                      else None)
         self._saturated = False
         self._qd_cmd = np.zeros(4)
+        np.percentile(np.zeros(3), 50.0)  # warm-up: numpy's first median/percentile call imports code (≈40 ms)
         fault_deadline: float | None = None
         n = 0
         clock.start()
@@ -426,17 +444,28 @@ class Daemon:
 
     def _check_feedback(self, fb: Any, now: float) -> str | None:
         """The watchdogs on the feedback: staleness, fault bits, non-finite values. None when healthy."""
-        stale = fb.stale_boards(now, self.feedback_timeout_s)
-        if stale:
-            return "; ".join(f"board {b}: no feedback for {age * 1e3:.0f} ms" for b, age in stale)
-        if fb.faults:
-            return "; ".join(fb.faults)
+        ages = fb.position_age_s
+        limit = self.feedback_timeout_s
+        for k, b in enumerate(fb.boards):
+            if not ages[k] <= limit:
+                return f"board {b}: no position feedback for {ages[k] * 1e3:.0f} ms (limit {limit * 1e3:.0f} ms)"
+        for i in range(len(fb.q)):
+            bits = int(fb.fault[i])
+            if bits:
+                names = [n for bit, n in AXIS_FAULT_BITS if bits & bit] or [f"0x{bits:02X}"]
+                j = self.cfg.robot.joints[i]
+                return f"board {j.board} axis {j.channel} ({j.name}): fault {'+'.join(names)}"
+        for k, b in enumerate(fb.boards):
+            if int(fb.can_status[k]) & CAN_BUS_OFF:
+                return f"board {b}: CAN bus-off"
+            if int(fb.board_status[k]) & BOARD_OVER_TEMPERATURE:
+                return f"board {b}: over-temperature"
         for v in fb.q:
             if not math.isfinite(v):
-                return f"non-finite joint angle {list(fb.q)}"
-        for v in fb.qd:
+                return f"non-finite joint angle {fb.q.tolist()}"
+        for v in fb.qdot:
             if not math.isfinite(v):
-                return f"non-finite joint velocity {list(fb.qd)}"
+                return f"non-finite joint velocity {fb.qdot.tolist()}"
         return None
 
     def _enter_fault(self, reason: str) -> None:
@@ -447,7 +476,8 @@ class Daemon:
         self._qd_cmd[:] = 0.0
         log.error("FAULT: %s — stopping the arm", reason)
         try:
-            self.driver.stop()
+            with self._emulator_running():
+                self.driver.stop()
         except Exception:
             log.exception("stopping the boards after the fault failed")
         self.notifier.status(f"FAULT: {reason}")
@@ -457,7 +487,7 @@ class Daemon:
             self.request_stop("stop command")
         elif cmd == "hold" and not self._held:
             self._held = True
-            self._q_hold = np.array(self.driver.last_q, dtype=float)
+            self._q_hold = np.array(self.driver.feedback.q, dtype=float)
             self._x_hold = np.array(self.kin.fk(self._q_hold), dtype=float)
             log.info("hold: operator command")
         elif cmd == "resume" and self._held:
@@ -473,7 +503,7 @@ class Daemon:
         msg["held"] = self._held
         deg = 180.0 / math.pi
         q = fb.q
-        qd = fb.qd
+        qd = fb.qdot
         c = self._qd_cmd
         mq, mqd, mc = msg["q"], msg["qd"], msg["qd_cmd"]
         for i in range(4):
