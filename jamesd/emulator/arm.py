@@ -16,7 +16,8 @@ supply ``V_s``; the winding (resistance R, inductance neglected: L/R ≈ 0.1 ms 
 back-EMF term ``−η·N²·k_t²/R·q̇``, signed so that a positive PWM turns the joint towards increasing encoder
 ticks (``JointConfig.sign``). With the H-bridge off (pad disabled) the winding is open: no torque, no back-EMF.
 The gear ratio N of each joint follows from its encoder factor: the encoder sits on the motor, so
-``N = encoder[ticks/deg] · 360 / counts_per_rev``. Joint friction and damping come from the URDF.
+``N = encoder[ticks/deg] · 360 / counts_per_rev``. Joint friction and damping come from the URDF, plus the
+transmission's dry friction (``MotorModel.friction_nm`` referred through the gear).
 
 Encoders: ``ticks = floor(JointConfig.ticks(q_deg))`` of the link angle, or, with the tendon option, of the motor
 side (the rotor), which is where a motor encoder measures.
@@ -35,6 +36,9 @@ from jamesd.config import JointConfig, RobotConfig
 from jamesd.model import URDF_PATH
 
 PWM_MODULUS = 1333  # counts = 100 % duty (facts §3)
+# impedance of the dry-friction constraints: MuJoCo's default (0.9, 0.95) lets a loaded joint creep several
+# degrees per second under a friction that should hold it; near-rigid values stop the creep
+_STIFF_SOLIMP = (0.999, 0.9999, 0.001, 0.5, 2.0)
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,10 @@ class MotorModel:
         rotor_inertia: rotor inertia J_m (kg·m²).
         efficiency: gear and transmission efficiency η (0..1].
         counts_per_rev: encoder counts per motor revolution (512 lines × 4 edges).
+        friction_nm: Coulomb friction of gearhead and tendon transmission, referred to the motor shaft (N·m);
+            at the joint it is ``friction_nm·N/η``. 4 mN·m (≈ 30 % of the stall torque through the gear) is an
+            assumption chosen so that the unpowered arm holds its posture under gravity, as a high-ratio
+            tendon drive does; 0 leaves only the URDF's joint friction.
     """
 
     supply_v: float = 12.0
@@ -56,6 +64,7 @@ class MotorModel:
     rotor_inertia: float = 9.0e-8
     efficiency: float = 0.7
     counts_per_rev: int = 2048
+    friction_nm: float = 0.004
 
     def gear_ratio(self, joint: JointConfig) -> float:
         """Motor revolutions per joint revolution, from the joint's encoder factor (ticks per joint degree)."""
@@ -70,6 +79,10 @@ class MotorModel:
         """Viscous joint torque per joint speed from the back-EMF with the bridge on (N·m·s/rad): η·N²·k_t²/R."""
         n = self.gear_ratio(joint)
         return self.efficiency * n * n * self.torque_constant ** 2 / self.resistance_ohm
+
+    def joint_friction(self, joint: JointConfig) -> float:
+        """Transmission Coulomb friction at the joint (N·m): friction_nm·N/η."""
+        return self.friction_nm * self.gear_ratio(joint) / self.efficiency
 
     def armature(self, joint: JointConfig) -> float:
         """Rotor inertia reflected to the joint (kg·m²): J_m·N²."""
@@ -189,6 +202,8 @@ class ArmPhysics:
                 shaft = self._add_rotor(spec, js, cfg)
             else:
                 js.armature = self.motor.armature(cfg)
+            # dry friction of the transmission on the motor shaft, as a stiff friction constraint
+            shaft.frictionloss = float(shaft.frictionloss) + self.motor.joint_friction(cfg)
             act = spec.add_actuator()
             act.name = f"motor_{cfg.name}"
             act.trntype = mujoco.mjtTrn.mjTRN_JOINT
@@ -199,6 +214,10 @@ class ArmPhysics:
             act.biasprm[2] = -self.motor.back_emf_damping(cfg)
             act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
             act.ctrlrange = [-1.0, 1.0]
+        for js in spec.joints:
+            if js.frictionloss > 0:
+                js.solref_friction = [2.0 * opt.timestep_s, 1.0]
+                js.solimp_friction = list(_STIFF_SOLIMP)
 
     def _add_rotor(self, spec: mujoco.MjSpec, link_joint: mujoco.MjsJoint, cfg: JointConfig) -> mujoco.MjsJoint:
         """A motor-side rotor on the link joint's axis, tied to the link by a fixed tendon (spring-damper)."""
