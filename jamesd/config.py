@@ -123,6 +123,10 @@ class RobotConfig:
         start_q_deg: the emulator's documented start posture, model degrees (inside the limits, not singular).
         position_source_boards: boards whose POSITION broadcast another board's firmware listens to (the
             VERSION 0x0113 shoulder decoupling on board 12 reads board 11's): it stays on, also after close.
+        urdf: the arm's URDF file; empty = the packaged ``jamesd/model/james_arm.urdf``. After changing a joint's
+            sign/offset or limits, regenerate one with ``python -m jamesd.model.build --config FILE --output
+            FILE.urdf`` and name it here, absolute or relative to the working directory (the kinematics refuses
+            a URDF that does not match; docs/model.md).
     """
 
     joints: tuple[JointConfig, ...] = field(default_factory=_james_joints)
@@ -131,6 +135,7 @@ class RobotConfig:
     vel_shift: int = 4
     start_q_deg: tuple[float, ...] = (30.0, -20.0, -30.0, 80.0)  # sigma_min(J) = 0.126 m/rad, docs/model.md
     position_source_boards: tuple[int, ...] = (11,)
+    urdf: str = ""
 
     @property
     def q_min(self) -> tuple[float, ...]:
