@@ -22,6 +22,8 @@ from jamesd.model.closed_form import hand_position_board
 LIMIT_TOLERANCE_RAD = 1e-9  # URDF vs configuration joint limits
 CLOSED_FORM_TOLERANCE_M = 1e-9  # URDF vs closed form, at the construction-time check configurations
 _CHECK_SAMPLES = 16  # random configurations (fixed seed) of the construction-time closed-form check
+_REGENERATE = ("regenerate the URDF with `python -m jamesd.model.build --config FILE --output FILE.urdf` and set "
+               "robot.urdf to it (docs/model.md)")
 
 
 class KinematicsError(ValueError):
@@ -47,8 +49,8 @@ class ArmKinematics:
         """Build and check the model.
 
         Args:
-            robot: robot configuration (joint names, limits, sign/offset); default: James's.
-            urdf_path: URDF file; default: the packaged ``james_arm.urdf``.
+            robot: robot configuration (joint names, limits, sign/offset, ``urdf``); default: James's.
+            urdf_path: URDF file; default: ``robot.urdf``, or the packaged ``james_arm.urdf`` when that is empty.
             check_closed_form: compare the URDF with James's closed-form FK through the configuration's
                 sign/offset (16 configurations, 1e-9 m); disable only for a deliberately different geometry.
 
@@ -58,7 +60,9 @@ class ArmKinematics:
             FileNotFoundError / ValueError: the URDF is missing or unparsable.
         """
         robot = robot or RobotConfig()
-        self.urdf_path = Path(urdf_path) if urdf_path is not None else URDF_PATH
+        if urdf_path is None:
+            urdf_path = robot.urdf or URDF_PATH
+        self.urdf_path = Path(urdf_path)
         self.model = pinocchio_model(self.urdf_path)
         self._data = self.model.createData()
         self.names: tuple[str, ...] = tuple(j.name for j in robot.joints)
@@ -95,7 +99,7 @@ class ArmKinematics:
                 raise KinematicsError(
                     f"{where}: joint '{name}' limits [{math.degrees(urdf_min[i]):g}, {math.degrees(urdf_max[i]):g}]"
                     f" deg differ from the configuration's robot.joints[{i}].q_min/q_max "
-                    f"[{robot.q_min[i]:g}, {robot.q_max[i]:g}] deg")
+                    f"[{robot.q_min[i]:g}, {robot.q_max[i]:g}] deg; {_REGENERATE}")
         q_min.flags.writeable = False
         q_max.flags.writeable = False
         self.q_min: np.ndarray = q_min
@@ -121,8 +125,7 @@ class ArmKinematics:
             raise KinematicsError(
                 f"{self.urdf_path}: the model's hand is {err[k]:.3g} m away from James's closed-form FK at "
                 f"q = {np.round(np.degrees(q[k]), 2).tolist()} deg through robot.joints sign/offset: the URDF "
-                f"does not match this configuration's calibration; regenerate it with "
-                f"`python -m jamesd.model.build --config FILE --output FILE.urdf`")
+                f"does not match this configuration's calibration; {_REGENERATE}")
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """Hand position [3] (m, base frame, z up) at joint angles ``q`` [4] (rad, model convention)."""

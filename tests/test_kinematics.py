@@ -160,7 +160,7 @@ def test_limits_that_disagree_with_the_urdf_are_refused() -> None:
 
 
 def test_a_stale_sign_offset_is_refused_with_the_fix() -> None:
-    with pytest.raises(KinematicsError, match=r"closed-form FK.*python -m jamesd\.model\.build"):
+    with pytest.raises(KinematicsError, match=r"closed-form FK.*python -m jamesd\.model\.build.*robot\.urdf"):
         ArmKinematics(_with_joint(ROBOT, 3, offset=0.0))
     ArmKinematics(_with_joint(ROBOT, 3, offset=0.0), check_closed_form=False)  # explicitly accepted
 
@@ -181,3 +181,21 @@ def test_urdf_that_does_not_fit_the_joints_is_refused(tmp_path) -> None:
         ArmKinematics(urdf_path=handless)
     with pytest.raises(FileNotFoundError):
         ArmKinematics(urdf_path=tmp_path / "missing.urdf")
+
+
+def test_a_recalibrated_robot_uses_its_regenerated_urdf_from_the_config(tmp_path) -> None:
+    from jamesd.config import from_dict
+    from jamesd.model.build import main
+
+    toml = tmp_path / "robot.toml"
+    toml.write_text("[[robot.joints]]\n[[robot.joints]]\n[[robot.joints]]\n[[robot.joints]]\noffset = 0.0\n",
+                    encoding="utf-8")
+    urdf = tmp_path / "robot.urdf"
+    assert main(["--config", str(toml), "--output", str(urdf)]) == 0
+    cfg = from_dict({"robot": {"urdf": str(urdf), "joints": [{}, {}, {}, {"offset": 0.0}]}})
+    kin = ArmKinematics(cfg.robot)
+    assert kin.urdf_path == urdf
+    for q in _random_q(50, seed=15):
+        np.testing.assert_allclose(kin.fk(q), _closed_form(cfg.robot, q), atol=1e-9)
+    with pytest.raises(FileNotFoundError):
+        ArmKinematics(dataclasses.replace(cfg.robot, urdf=str(tmp_path / "nowhere.urdf")))
