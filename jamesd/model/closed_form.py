@@ -3,6 +3,8 @@
 The closed form of icub-main ``src/armFeedfwdModel/main.cpp`` (facts §7, reduced algebraically there), in the
 board angles: θ1 = board j1, θ2 = board j0, θ3 = board j2, θ4 = board j3, with l1 = 0.05, l2 = 0.22,
 l3 = 0.16 m and a = θ2/2 + π/4 (the shoulder link turns by half of θ2: a coupled double joint).
+Checked against the source (radian inputs despite its "(deg)" comment; the expression reduces exactly to this
+one, 2.8e-16 m over 2000 random configurations): docs/model.md §1.
 """
 
 from __future__ import annotations
