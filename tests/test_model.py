@@ -187,3 +187,34 @@ def test_pinocchio_model_errors_are_clear(tmp_path) -> None:
     bad.write_text("<notarobot/>", encoding="utf-8")
     with pytest.raises(ValueError, match="not a usable URDF"):
         pinocchio_model(bad)
+
+
+def _mujoco_coupling_drift_deg(solref: list[float] | None, solimp: list[float] | None) -> float:
+    """Worst mimic-coupling violation (deg) of the URDF in MuJoCo, falling passively for 3 s from the start."""
+    mujoco = pytest.importorskip("mujoco")
+    spec = mujoco.MjSpec.from_file(str(URDF_PATH))
+    for eq in spec.equalities:
+        if solref is not None:
+            eq.solref = solref
+        if solimp is not None:
+            eq.solimp = solimp
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    adr = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, i): int(m.jnt_qposadr[i]) for i in range(m.njnt)}
+    q = dict(zip(("q0", "q1", "q2", "q3"), np.radians(ROBOT.start_q_deg), strict=True))
+    for name, value in q.items():
+        d.qpos[adr[name]] = value
+    d.qpos[adr["q0_half_a"]], d.qpos[adr["q0_half_b"]] = -q["q0"] / 2, q["q0"] / 2
+    worst = 0.0
+    for _ in range(int(3.0 / m.opt.timestep)):
+        mujoco.mj_step(m, d)
+        half = d.qpos[adr["q0"]] / 2
+        worst = max(worst, abs(d.qpos[adr["q0_half_a"]] + half), abs(d.qpos[adr["q0_half_b"]] - half))
+    assert np.isfinite(d.qpos).all()
+    return math.degrees(worst)
+
+
+def test_mujoco_keeps_the_rolling_shoulder_coupled_under_gravity() -> None:
+    # Guards the q0 drive frame's inertia (docs/model.md §2): with a 1 g frame this drift exceeded 100 deg.
+    assert _mujoco_coupling_drift_deg(None, None) < 5.0
+    assert _mujoco_coupling_drift_deg([0.005, 1.0], [0.99, 0.999, 0.001, 0.5, 2.0]) < 0.1  # the documented tuning
