@@ -197,7 +197,7 @@ class CLIK:
         """Build from the CLIK configuration and the joint limits (rad, model convention, 4 each)."""
         if cfg.null_projector not in NULL_PROJECTORS:
             raise ValueError(f"clik.null_projector must be one of {NULL_PROJECTORS}, not {cfg.null_projector!r}")
-        for name in ("k_bar", "sigma_bar", "ke", "tau_e", "integral_limit_m"):
+        for name in ("k_bar", "sigma_bar", "ke", "tau_e", "integral_limit_m", "integral_zone_m"):
             if not getattr(cfg, name) > 0:
                 raise ValueError(f"clik.{name} must be > 0")
         if not cfg.null_gain >= 0:
@@ -209,6 +209,7 @@ class CLIK:
         self._kp = cfg.ke * cfg.tau_e  # proportional gain K_e·τ_e (1/s)
         self._ki = cfg.ke  # integral gain K_e (1/s²)
         self._ilim = cfg.integral_limit_m
+        self._zone2 = cfg.integral_zone_m**2
         self._k_bar = cfg.k_bar
         self._sigma_bar = cfg.sigma_bar
         self._exact_null = cfg.null_projector == "exact"
@@ -219,6 +220,7 @@ class CLIK:
         self.last_k2 = 0.0
         self.last_sigma_min = 0.0
         self.last_error_norm = 0.0
+        self.last_fixed = 0  # bit mask of the joints held at their velocity bound in the last step
 
     def reset(self) -> None:
         """Forget the integral (e.g. when the reference is re-synchronised to the hand)."""
@@ -230,7 +232,8 @@ class CLIK:
         return np.array((self._z0, self._z1, self._z2))
 
     def step(self, x_ref: np.ndarray, xd_ref: np.ndarray, x: np.ndarray, J: np.ndarray, q: np.ndarray,
-             dt: float, saturated: bool = False) -> np.ndarray:
+             dt: float, saturated: bool = False,
+             bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> np.ndarray:
         """One CLIK tick: joint-velocity command qdot* [4] (rad/s).
 
         Args:
@@ -241,6 +244,11 @@ class CLIK:
             q: measured joint angles [4] (rad), for the null-space term.
             dt: loop period (s), the integration step of ∫e dt.
             saturated: the safety layer saturated or clamped the previous command: hold the integral.
+            bounds: optional per-joint velocity intervals (lo [4], hi [4], rad/s), ``SafetyLayer.bounds(q, dt)``.
+                A joint whose solution leaves its interval is held at the bound and eq. (6) is solved again for
+                the others with the rest of v (its Jacobian column removed), so that a joint stopped by its
+                limit does not also stop the hand: with an unreachable reference the arm settles where the
+                remaining joints cannot reduce the error (the nearest reachable point).
 
         Non-finite inputs give a non-finite command (the safety layer turns it into a zero command and a fault);
         the integral only ever absorbs finite errors.
@@ -259,18 +267,59 @@ class CLIK:
         m0, m1, m2, m3 = self._q_mid
         w0, w1, w2, w3 = self._null_w
         q0, q1, q2, q3 = q.tolist()
-        qa = (-w0 * (q0 - m0), -w1 * (q1 - m1), -w2 * (q2 - m2), -w3 * (q3 - m3))
-        d0, d1, d2, d3, k2, smin = _dls_core(J.tolist(), v0, v1, v2, qa, self._k_bar, self._sigma_bar,
-                                             self._exact_null)
+        qa = [-w0 * (q0 - m0), -w1 * (q1 - m1), -w2 * (q2 - m2), -w3 * (q3 - m3)]
+        Jl = J.tolist()
+        *qd, k2, smin = _dls_core(Jl, v0, v1, v2, qa, self._k_bar, self._sigma_bar, self._exact_null)
+        fixed = 0
+        if bounds is not None:
+            lo, hi = bounds
+            for _ in range(3):  # at most 3 joints held: then one is left to solve for
+                # hold the joint that overshoots its interval by the largest factor (one at a time: holding one
+                # changes what the others need)
+                worst = -1
+                worst_ratio = 1.0
+                for i in range(4):
+                    if fixed >> i & 1:
+                        continue
+                    c = qd[i]
+                    if c > hi[i]:
+                        ratio = c / hi[i] if hi[i] > 0.0 else math.inf
+                    elif c < lo[i]:
+                        ratio = c / lo[i] if lo[i] < 0.0 else math.inf
+                    else:
+                        continue
+                    if ratio > worst_ratio or worst < 0:
+                        worst, worst_ratio = i, ratio
+                if worst < 0:
+                    break
+                fixed |= 1 << worst
+                rows = [list(Jl[0]), list(Jl[1]), list(Jl[2])]
+                held = [0.0, 0.0, 0.0, 0.0]
+                for i in range(4):
+                    if fixed >> i & 1:
+                        # hold at the bound (pre-existing holds keep their value); remove the column
+                        held[i] = hi[i] if qd[i] > hi[i] else (lo[i] if qd[i] < lo[i] else qd[i])
+                        qd[i] = held[i]
+                        rows[0][i] = rows[1][i] = rows[2][i] = 0.0
+                        qa[i] = 0.0
+                r0 = v0 - sum(Jl[0][i] * held[i] for i in range(4))
+                r1 = v1 - sum(Jl[1][i] * held[i] for i in range(4))
+                r2 = v2 - sum(Jl[2][i] * held[i] for i in range(4))
+                *sol, k2, smin = _dls_core(rows, r0, r1, r2, qa, self._k_bar, self._sigma_bar, self._exact_null)
+                for i in range(4):
+                    if not fixed >> i & 1:
+                        qd[i] = sol[i]
         out = self._qdot
-        out[0] = d0
-        out[1] = d1
-        out[2] = d2
-        out[3] = d3
+        out[0] = qd[0]
+        out[1] = qd[1]
+        out[2] = qd[2]
+        out[3] = qd[3]
         self.last_k2 = k2
         self.last_sigma_min = smin
-        self.last_error_norm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        if not saturated and 0.0 < dt < math.inf and math.isfinite(e0 + e1 + e2):
+        self.last_fixed = fixed
+        err2 = e0 * e0 + e1 * e1 + e2 * e2
+        self.last_error_norm = math.sqrt(err2)
+        if not saturated and 0.0 < dt < math.inf and err2 < self._zone2:  # NaN fails the comparisons
             lim = self._ilim
             self._z0 = min(lim, max(-lim, self._z0 + e0 * dt))
             self._z1 = min(lim, max(-lim, self._z1 + e1 * dt))

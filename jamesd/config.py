@@ -164,6 +164,8 @@ class CLIKConfig:
         tau_e: time constant τ_e of the regulator's zero (s); proportional gain is ke*tau_e (1/s).
         integral_limit_m: bound on each component of ∫e dt (m·s), anti-windup.
         null_gain: gain of the null-space joint-limit-avoidance velocity (1/s).
+        integral_zone_m: ∫e dt accumulates only while |e| is below this (m), anti-windup for large steps and
+            unreachable references.
         null_projector: ``exact`` (project qdot_a onto ker J) or ``damped`` (the paper's literal I − J_DLS J,
             which leaks qdot_a into the hand motion while k² > 0); see docs/clik.md.
     """
@@ -174,6 +176,7 @@ class CLIKConfig:
     tau_e: float = 30.0
     integral_limit_m: float = 0.02
     null_gain: float = 0.5
+    integral_zone_m: float = 0.02
     null_projector: str = "exact"
 
 
@@ -335,7 +338,7 @@ def validate(cfg: Config) -> Config:
     if s.feedback_timeout_periods < 1:
         raise ConfigError("safety.feedback_timeout_periods: must be >= 1")
     c = cfg.clik
-    for name in ("k_bar", "sigma_bar", "ke", "tau_e", "integral_limit_m"):
+    for name in ("k_bar", "sigma_bar", "ke", "tau_e", "integral_limit_m", "integral_zone_m"):
         if not getattr(c, name) > 0:
             raise ConfigError(f"clik.{name}: must be > 0")
     if c.null_gain < 0:

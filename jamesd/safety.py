@@ -6,11 +6,11 @@ margin [rad]) to a safe command. :class:`SafetyLayer` holds the limits from the 
 
 Per joint i the allowed velocity interval [lo_i, hi_i] always contains 0:
 
-* toward a limit at distance d ≥ 0 the allowed speed is min(qd_max, qd_max·d/margin, d/dt): it decelerates
-  linearly inside the margin (the distance then decays exponentially, rate qd_max/margin) and a single step
-  never crosses the limit;
-* a joint at or outside a limit may not move further out (allowed 0) but may move back inward at up to qd_max;
-* inward motion is never limited beyond qd_max.
+* toward a limit at distance d > 0 the limit allows min(qd_max·d/margin, d/dt): the speed ramps down linearly
+  inside the margin (the distance then decays exponentially, rate qd_max/margin) and a single step never
+  crosses the limit;
+* a joint at or outside a limit may not move further out (allowed 0) but may move back inward;
+* inward motion is limited by the speed saturation only.
 
 The command is first clamped per joint to [lo_i, hi_i] (a limit is a per-joint constraint: only that joint
 stops, the others keep moving), then the whole vector is scaled uniformly so that max_i |qdot_i| ≤ qd_max
@@ -59,6 +59,30 @@ class SafetyResult:
     def limited_joints(self) -> tuple[int, ...]:
         """The indices of the joints clamped by a limit."""
         return tuple(i for i in range(4) if self.limited >> i & 1)
+
+
+def _allowed_speed(d: float, ramp: float, step: float) -> float:
+    """Speed (rad/s) a joint limit allows toward it at distance d (rad; ≤ 0 or NaN: at/beyond it, none)."""
+    if not d > 0.0:
+        return 0.0
+    return min(ramp * d, step * d)
+
+
+def velocity_bounds(q: Sequence[float], dt: float, q_min: Sequence[float], q_max: Sequence[float], qd_max: float,
+                    margin: float) -> tuple[list[float], list[float]]:
+    """Per-joint velocity intervals the joint limits allow (lo_i ≤ 0 ≤ hi_i, rad/s; ±inf far from a limit).
+
+    :func:`limit_command` clamps each joint to its interval and then scales the whole vector to qd_max. The
+    CLIK takes the same intervals (``CLIK.step(..., bounds=)``) to re-solve for the other joints when one is
+    stopped by its limit. A non-finite q_i gives [0, 0]; a bad dt gives [0, 0] for every joint.
+    """
+    if not 0.0 < dt < math.inf:
+        return [0.0] * len(q), [0.0] * len(q)
+    ramp = qd_max / margin if margin > 0.0 else math.inf
+    step = _STEP_SHRINK / dt
+    lo = [-_allowed_speed(qi - a, ramp, step) for qi, a in zip(q, q_min, strict=True)]
+    hi = [_allowed_speed(b - qi, ramp, step) for qi, b in zip(q, q_max, strict=True)]
+    return lo, hi
 
 
 def _fault(out: SafetyResult, name: str) -> SafetyResult:
@@ -110,17 +134,14 @@ def limit_command(q: Sequence[float], qdot_cmd: Sequence[float], dt: float, q_mi
     peak = 0.0
     res = out.qdot
     for i in range(4):
-        qi = ql[i]
         c = cl[i]
         if c > 0.0:
-            d = hil[i] - qi  # distance to the upper limit (rad), < 0 when beyond it
-            allowed = 0.0 if d <= 0.0 else min(qd_max, ramp * d, step * d)
+            allowed = _allowed_speed(hil[i] - ql[i], ramp, step)
             if c > allowed:
                 c = allowed
                 limited |= 1 << i
         elif c < 0.0:
-            d = qi - lol[i]
-            allowed = 0.0 if d <= 0.0 else min(qd_max, ramp * d, step * d)
+            allowed = _allowed_speed(ql[i] - lol[i], ramp, step)
             if -c > allowed:
                 c = -allowed
                 limited |= 1 << i
@@ -184,6 +205,10 @@ class SafetyLayer:
             if r.limited:
                 self.n_limited += 1
         return r
+
+    def bounds(self, q: np.ndarray, dt: float) -> tuple[list[float], list[float]]:
+        """The allowed velocity intervals (lo [4], hi [4], rad/s) at q for a command held dt seconds."""
+        return velocity_bounds(q.tolist(), dt, self.q_min, self.q_max, self.qd_max, self.margin)
 
     def clear_fault(self) -> None:
         """Forget the sticky ``last_fault`` (counters are kept)."""
