@@ -92,6 +92,10 @@ class Pc:
 
     def configure(self, mask: int = 0x45, tlim: bool = True, enable: bool = True) -> None:
         """The PC's open sequence with James's PIDs and Table I limits, then enable holding position."""
+        if self.gen == "g2":  # G2 enables only after acknowledging the PC's CAN protocol version
+            major, minor = TABLES["g2"].can_protocol
+            for b in ROBOT.boards:
+                self.send(b, "GET_FIRMWARE_VERSION", 0, bytes([major, minor]))
         for j in ROBOT.joints:
             b, ax, p = j.board, j.channel, j.pid
             gains = [("SET_P_GAIN", p.kp), ("SET_D_GAIN", p.kd), ("SET_I_GAIN", p.ki), ("SET_ILIM_GAIN", p.ilim),
@@ -466,9 +470,24 @@ def test_g2_discovery_and_control_mode_reply(g2: Pc) -> None:
 
 
 def test_g2_refuses_to_enable_before_the_pid_is_set(g2: Pc) -> None:
+    major, minor = TABLES["g2"].can_protocol
+    reply = g2.request(11, "GET_FIRMWARE_VERSION", 0, bytes([major, minor]))
+    assert len(reply) == 8 and reply[5:] == bytes([major, minor, 1])
     g2.send(11, "SET_CONTROL_MODE", 0, bytes([1]))
     g2.run(0.001)
     assert g2.request(11, "GET_CONTROL_MODE", 0)[1] == TABLES["g2"].control_modes["HW_FAULT"]
+    g2.send(11, "SET_CONTROL_MODE", 0, bytes([TABLES["g2"].control_modes["FORCE_IDLE"]]))
+    g2.run(0.001)
+    assert g2.request(11, "GET_CONTROL_MODE", 0)[1] == 0  # from hwFault only forceIdle leads out
+
+
+def test_g2_refuses_to_enable_without_the_protocol_ack(g2: Pc) -> None:
+    for name, v in (("SET_P_GAIN", 32), ("SET_D_GAIN", 128), ("SET_I_GAIN", 1), ("SET_ILIM_GAIN", 1333),
+                    ("SET_OFFSET", 0), ("SET_SCALE", 4), ("SET_TLIM", 1333)):
+        g2.send(12, name, 1, struct.pack("<h", v))
+    g2.send(12, "SET_CONTROL_MODE", 1, bytes([1]))
+    g2.run(0.001)
+    assert g2.request(12, "GET_CONTROL_MODE", 1)[1] == TABLES["g2"].control_modes["HW_FAULT"]
 
 
 def test_g2_velocity_needs_velocity_mode_and_times_out(g2: Pc) -> None:

@@ -97,7 +97,8 @@ def main(argv: Sequence[str] | None = None, stop: threading.Event | None = None)
         emu.run(stop, duration_s=args.duration)
     finally:
         stop.set()
-        reporter.join(timeout=1.0)
+        if reporter.is_alive():
+            reporter.join(timeout=1.0)
         bus.shutdown()
     s = emu.stats
     print(f"jamesd-emulator: stopped after {emu.now_s:.3f} s simulated: {s.rx} frames in, {s.tx} out, "

@@ -988,8 +988,8 @@ class BoardFirmware:
             return
         if a.mode == MODE_IDLE:
             if value != MODE_IDLE:
-                if a.rec_pid != _REC_PID_ALL:
-                    a.mode = MODE_HW_FAULT  # "PID IS NOT SET"
+                if not self.protocol_ack or a.rec_pid != _REC_PID_ALL:
+                    a.mode = MODE_HW_FAULT  # "can protocol NOT ack" / "PID IS NOT SET"
                     return
                 a.pad = True
                 self._g2_set_mode(a, value)

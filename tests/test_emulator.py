@@ -1,0 +1,329 @@
+"""The composed emulator: co-simulation clock, determinism, physics options, faults, CLI and the board driver.
+
+Observations are made on the bus (frames the boards send), as a PC would see them.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import struct
+import threading
+
+import can
+import numpy as np
+import pytest
+from test_firmware import ROBOT, TABLES, Pc
+
+from jamesd.config import Config
+from jamesd.emulator import cli
+from jamesd.emulator.arm import ArmPhysics, MotorModel
+from jamesd.emulator.emulator import Emulator
+from jamesd.emulator.faults import FaultConfig, FaultSpecError
+
+_channels = itertools.count()
+
+
+def _pos_id(board: int) -> int:
+    return 0x100 | (board << 4) | TABLES["g1"].broadcast("POSITION").type
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Clock, determinism, physics
+
+
+def test_advance_keeps_fractional_milliseconds() -> None:
+    bus = can.Bus(interface="virtual", channel=f"emu-{next(_channels)}")
+    try:
+        emu = Emulator(ROBOT, bus)
+        runs = [emu.advance(0.0025) for _ in range(4)]
+        assert runs == [2, 3, 2, 3] and emu.now_s == pytest.approx(0.010)
+        with pytest.raises(ValueError):
+            emu.advance(-0.001)
+    finally:
+        bus.shutdown()
+
+
+def _script(p: Pc) -> list[tuple[int, int, bytes]]:
+    p.configure(mask=0x7F)
+    j = ROBOT.joints[2]
+    p.send(j.board, "POSITION_MOVE", j.channel, struct.pack("<ih", round(j.ticks(-20.0)), 2000))
+    p.run(0.3)
+    return p.log
+
+
+def test_same_frames_in_give_the_same_frames_out() -> None:
+    a, b = Pc(faults="drop=0.05,corrupt=0.05,seed=7"), Pc(faults="drop=0.05,corrupt=0.05,seed=7")
+    try:
+        assert _script(a) == _script(b)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_motor_model_numbers() -> None:
+    m = MotorModel()
+    j0 = ROBOT.joints[0]
+    n = m.gear_ratio(j0)
+    assert n == pytest.approx(1261.52 * 360 / 2048)
+    assert m.duty_gain(j0) == pytest.approx(0.7 * n * 0.0116 * 12.0 / 7.0)
+    assert m.back_emf_damping(j0) == pytest.approx(0.7 * n * n * 0.0116 ** 2 / 7.0)
+    arm = ArmPhysics(ROBOT)
+    # stall torque through the gear exceeds the worst gravity load of each joint at the start posture
+    import mujoco
+
+    mujoco.mj_forward(arm.model, arm.data)
+    for i, j in enumerate(ROBOT.joints):
+        assert m.duty_gain(j) > abs(arm.data.qfrc_bias[arm._vadr[i]])
+
+
+def test_hard_stops_just_beyond_the_firmware_limits() -> None:
+    arm = ArmPhysics(ROBOT)
+    for i, j in enumerate(ROBOT.joints):
+        lo, hi = np.degrees(arm.model.jnt_range[arm._jid[i]])
+        fw = sorted((j.model_deg(j.fw_min), j.model_deg(j.fw_max)))
+        assert lo == pytest.approx(fw[0] - 2.0) and hi == pytest.approx(fw[1] + 2.0)
+
+
+def test_unpowered_arm_holds_its_posture_and_encoders_map_the_links() -> None:
+    p = Pc()
+    try:
+        p.send(11, "SET_BCAST_POLICY", 0, struct.pack("<I", 1))
+        p.send(12, "SET_BCAST_POLICY", 0, struct.pack("<I", 1))
+        p.run(0.5)
+        q = p.emu.q_deg()
+        assert q == pytest.approx(list(ROBOT.start_q_deg), abs=1.0)
+        _, t0, t1 = p.positions(12)[-1]
+        assert t0 == math.floor(ROBOT.joints[2].ticks(q[2])) or abs(t0 - ROBOT.joints[2].ticks(q[2])) < 2
+        assert abs(t1 - ROBOT.joints[3].ticks(q[3])) < 2
+    finally:
+        p.close()
+
+
+def test_elastic_tendons_let_the_link_lag_the_motor() -> None:
+    results = {}
+    for elastic in (False, True):
+        p = Pc(elastic=elastic)
+        try:
+            p.configure(mask=0x01)
+            j = ROBOT.joints[3]
+            start = p.positions(12)[-1][2]
+            target = round(j.ticks(ROBOT.start_q_deg[3] - 15.0))
+            p.send(12, "POSITION_MOVE", 1, struct.pack("<ih", target, round(abs(target - start) * 100 / 300)))
+            gaps = []
+            for _ in range(60):
+                p.run(0.01)
+                motor_deg = j.q_from_ticks(p.emu.arm.encoder_ticks()[3])  # what the encoder reads now
+                gaps.append(abs(motor_deg - p.emu.q_deg()[3]))
+            p.run(0.5)
+            assert abs(p.positions(12)[-1][2] - target) < 100  # the servo still gets there
+            results[elastic] = max(gaps)
+        finally:
+            p.close()
+    assert results[False] < 0.05  # rigid: the encoder reads the link
+    assert results[True] > 10 * results[False] and results[True] > 0.2  # tendon: the link lags the motor
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Faults, each observed on the bus
+
+
+def test_fault_spec_parsing() -> None:
+    f = FaultConfig.parse("drop=0.1, delay_ms=3,corrupt=0.01,silent=12@5,stuck=q3@1.5,"
+                          "fault=11:0:overcurrent@2,fault=12:busoff@4,seed=3")
+    assert (f.drop, f.delay_ms, f.corrupt, f.silent, f.stuck, f.seed) == (0.1, 3, 0.01, ((12, 5.0),), ((3, 1.5),), 3)
+    assert [(b.board, b.axis, b.kind, b.at_s) for b in f.bits] == [(11, 0, "overcurrent", 2.0),
+                                                                  (12, None, "busoff", 4.0)]
+    assert FaultConfig.parse("").active is False
+    for bad in ("drop=2", "nonsense=1", "stuck=q9@1", "fault=11:3:overcurrent", "fault=11:melt@1", "drop",
+                "delay_ms=-1", "silent=x@1"):
+        with pytest.raises(FaultSpecError):
+            FaultConfig.parse(bad)
+    bus = can.Bus(interface="virtual", channel=f"emu-{next(_channels)}")
+    try:
+        with pytest.raises(ValueError, match="no emulated board 13"):
+            Emulator(ROBOT, bus, faults="silent=13@1")
+    finally:
+        bus.shutdown()
+
+
+def _position_count(faults: str, seconds: float = 0.5) -> tuple[int, Pc]:
+    p = Pc(faults=faults)
+    for _ in range(5):  # drop also loses received frames: repeat the setting
+        p.send(11, "SET_BCAST_POLICY", 0, struct.pack("<I", 1))
+    p.run(seconds)
+    return len(p.frames(_pos_id(11))), p
+
+
+def test_drop_ratio() -> None:
+    full, a = _position_count("")
+    lossy, b = _position_count("drop=0.3,seed=1")
+    a.close()
+    b.close()
+    assert full == 100
+    assert 55 <= lossy <= 85  # ~70 expected (binomial, n=100)
+    assert b.emu.stats.dropped >= 100 - lossy  # plus the settings lost on the way in
+
+
+def test_delay() -> None:
+    for delay in (0, 7):
+        p = Pc(faults=f"delay_ms={delay}")
+        try:
+            p.send(11, "GET_P_GAIN")
+            p.run(0.02)
+            assert [ms for ms, _ in p.frames(0x0B0)] == [delay]
+        finally:
+            p.close()
+
+
+def test_corrupted_bytes() -> None:
+    p = Pc(faults="corrupt=0.5,seed=2")
+    try:
+        for _ in range(40):
+            p.send(12, "GET_P_GAIN", 1)
+            p.run(0.001)
+        clean = bytes([TABLES["g1"].command("GET_P_GAIN").code | 0x80, 10, 0])
+        replies = [d for _, d in p.frames(0x0C0)]
+        bad = [d for d in replies if d != clean]
+        assert len(replies) == 40 and 10 <= len(bad) <= 30
+        assert all(len(d) == 3 and sum(x != y for x, y in zip(d, clean, strict=True)) == 1 for d in bad)
+        assert p.emu.stats.corrupted == len(bad)
+    finally:
+        p.close()
+
+
+def test_silent_board() -> None:
+    p = Pc(faults="silent=12@0.1")
+    try:
+        for b in (11, 12):
+            p.send(b, "SET_BCAST_POLICY", 0, struct.pack("<I", 1))
+        p.run(0.3)
+        assert max(ms for ms, _ in p.frames(_pos_id(12))) < 100
+        assert max(ms for ms, _ in p.frames(_pos_id(11))) > 290
+        since = p.ms
+        p.send(12, "GET_P_GAIN")
+        p.run(0.01)
+        assert p.frames(0x0C0, since) == []  # no reply either
+    finally:
+        p.close()
+
+
+def test_stuck_encoder() -> None:
+    p = Pc(faults="stuck=q3@0.2")
+    try:
+        p.configure(mask=0x01)
+        j = ROBOT.joints[3]
+        p.send(12, "POSITION_MOVE", 1, struct.pack("<ih", round(j.ticks(ROBOT.start_q_deg[3] - 20.0)), 3000))
+        p.run(0.5)
+        late = {t1 for ms, _, t1 in p.positions(12) if ms >= 200}
+        assert len(late) == 1  # frozen
+        assert abs(p.emu.q_deg()[3] - j.q_from_ticks(late.pop())) > 1.0  # while the arm moved
+    finally:
+        p.close()
+
+
+def test_overcurrent_fault_bit_trips_the_axis() -> None:
+    p = Pc(faults="fault=12:1:overcurrent@0.1")
+    try:
+        p.configure(mask=0x04 | 0x01)
+        p.run(0.2)
+        status = p.frames(0x100 | (12 << 4) | 3)
+        assert len(status) == 1 and status[0][1][2] == 0x08 and 100 <= status[0][0] <= 105
+        assert p.request(12, "GET_CONTROL_MODE", 1)[1] == 0  # idle
+        assert p.request(12, "GET_CONTROL_MODE", 0)[1] == 1  # the other axis keeps running
+    finally:
+        p.close()
+
+
+def test_bus_off_status_is_reported_every_slot() -> None:
+    p = Pc(faults="fault=11:busoff@0.05")
+    try:
+        p.send(11, "SET_BCAST_POLICY", 0, struct.pack("<I", 0x04))
+        p.run(0.1)
+        status = p.frames(0x100 | (11 << 4) | 3)
+        assert [ms for ms, _ in status] == list(range(52, 100, 5))
+        assert all(d[4] == 0x02 for _, d in status)
+    finally:
+        p.close()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The standalone emulator and the protocol engineer's board driver
+
+
+def test_cli_serves_a_second_bus_in_real_time() -> None:
+    channel = f"emu-cli-{next(_channels)}"
+    pc = can.Bus(interface="virtual", channel=channel)
+    stop = threading.Event()
+    rc: list[int] = []
+    th = threading.Thread(target=lambda: rc.append(cli.main(
+        ["--interface", "virtual", "--channel", channel, "--firmware", "g2", "--status-interval", "0"], stop)))
+    th.start()
+    try:
+        reply = None
+        for _ in range(50):  # the emulator thread starts up; ask until it answers
+            pc.send(can.Message(arbitration_id=0x70F, data=b"\xff", is_extended_id=False))
+            reply = pc.recv(0.1)
+            if reply is not None:
+                break
+        assert reply is not None and reply.arbitration_id in (0x7B0, 0x7C0) and len(reply.data) == 5
+    finally:
+        stop.set()
+        th.join(timeout=5)
+        pc.shutdown()
+    assert rc == [0]
+
+
+def test_cli_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["--interface", "no-such-interface", "--channel", "x"]) == 2
+    assert "cannot open CAN interface" in capsys.readouterr().err
+    assert cli.main(["--interface", "virtual", "--channel", "x", "--faults", "stuck=elbow@1"]) == 2
+    assert "--faults" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("firmware", ["g1", "g2"])
+def test_board_driver_brings_up_and_moves_the_emulated_arm(firmware: str) -> None:
+    from jamesd.can.boards import BoardDriver
+    from jamesd.can.bus import CanBus
+
+    cfg = Config()
+    channel = f"emu-drv-{next(_channels)}"
+    pc = CanBus(can.Bus(interface="virtual", channel=channel))
+    ebus = can.Bus(interface="virtual", channel=channel)
+    emu = Emulator(cfg, ebus, firmware=firmware)
+    stop = threading.Event()
+    th = threading.Thread(target=emu.run, args=(stop,), daemon=True)  # real time, only during bring-up
+    th.start()
+    drv = BoardDriver(pc, cfg.robot, cfg.can)
+    try:
+        info = drv.bring_up()
+    finally:
+        stop.set()
+        th.join(timeout=5)
+    try:
+        assert {b.generation for b in info.values()} == {firmware}
+        assert drv.mode == ("position" if firmware == "g1" else "velocity")
+        now = 0.0
+        fb = drv.poll(now)
+        q = np.array(fb.q, dtype=float)
+        start = q.copy()
+        qd = np.radians([0.0, 5.0, 0.0, -10.0])  # deg/s -> rad/s, well under the ±25 deg/s saturation
+        for k in range(150):  # co-simulation: the daemon's 10 ms loop
+            v = qd if k < 100 else np.zeros(4)
+            q = q + v * 0.01
+            drv.command(v, q, now)
+            emu.advance(0.01)
+            now += 0.01
+            fb = drv.poll(now)
+        moved = np.degrees(np.array(fb.q) - start)
+        assert moved == pytest.approx([0.0, 5.0, 0.0, -10.0], abs=0.3)
+        assert np.degrees(np.array(emu.q_deg()) * math.pi / 180 - start) == pytest.approx(moved, abs=0.1)
+        drv.close()
+        emu.advance(0.05)
+        assert all(b.mode(ax) == 0 for b in emu.boards.values() for ax in (0, 1))
+        keep = TABLES[firmware].mask("POSITION")  # board 11 keeps POSITION for board 12's shoulder decoupling
+        assert {a: b.mask for a, b in emu.boards.items()} == {
+            a: keep if a in cfg.robot.position_source_boards else 0 for a in emu.boards}
+    finally:
+        pc.bus.shutdown()
+        ebus.shutdown()
