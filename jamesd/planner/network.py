@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.special import expit as _expit  # logistic σ(x) = 1 / (1 + e^{-x}), a ufunc
 
 from jamesd.planner.problem import NU, NX, Preset
 
@@ -103,16 +104,17 @@ class Network:
 class Mu0:
     """μ_0(ξ) for one sample with preallocated buffers (the receding-horizon law, evaluated every planner step).
 
-    The input normalisation and the biases are folded into augmented matrices at construction, so one call is
-    five numpy operations with ``out=`` and no allocation.
+    The input normalisation, the biases and the hidden tanh's affine form ``tanh(a) = 2σ(2a) − 1`` (σ = logistic,
+    cheaper than numpy's float64 tanh) are folded into augmented matrices at construction, so one call is five
+    numpy operations with ``out=`` and no allocation: dot, σ, dot, tanh, scale.
     """
 
     def __init__(self, net: Network) -> None:
         nu = net.nu
-        # K_aug [ν, 7] = [K_0 / in_scale | k_0] acts on the augmented input [ξ, 1].
-        self._Ka = np.ascontiguousarray(np.hstack([net.K[0] / net.in_scale, net.k[0][:, None]]))
-        # C_aug [3, ν+1] = [C_0 | b_0] acts on the augmented hidden layer [tanh(.), 1].
-        self._Ca = np.ascontiguousarray(np.hstack([net.C[0], net.b[0][:, None]]))
+        # K_aug [ν, 7] = 2 [K_0 / in_scale | k_0] acts on [ξ, 1] and gives 2 a1, so σ(.) = (1 + tanh(a1)) / 2.
+        self._Ka = np.ascontiguousarray(2.0 * np.hstack([net.K[0] / net.in_scale, net.k[0][:, None]]))
+        # C_aug [3, ν+1] = [2 C_0 | b_0 − C_0 1] acts on [σ(2 a1), 1]: C_0 tanh(a1) + b_0.
+        self._Ca = np.ascontiguousarray(np.hstack([2.0 * net.C[0], (net.b[0] - net.C[0].sum(axis=1))[:, None]]))
         self._U = float(net.U)
         self.xi = np.zeros(NX + 1)  # input buffer [ξ, 1]: write ξ into xi[:6] (or use __call__)
         self.xi[NX] = 1.0
@@ -124,7 +126,7 @@ class Mu0:
     def evaluate(self) -> np.ndarray:
         """μ_0 of the state already written into ``self.xi[:6]``; returns the ``self.u`` buffer (overwritten)."""
         np.dot(self._Ka, self.xi, out=self._hv)
-        np.tanh(self._hv, out=self._hv)
+        _expit(self._hv, out=self._hv)
         np.dot(self._Ca, self._h, out=self.u)
         np.tanh(self.u, out=self.u)
         np.multiply(self.u, self._U, out=self.u)
