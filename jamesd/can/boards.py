@@ -180,8 +180,9 @@ class BoardDriver:
         self._board_index = {b: i for i, b in enumerate(self.boards)}
         n = len(robot.joints)
         # per joint: ticks = a * q_rad + b  (ticks = (sign*q_deg + offset + zero) * encoder)
-        self._a = np.array([j.sign * j.encoder * 180.0 / math.pi for j in robot.joints])
-        self._b = np.array([(j.offset + j.zero) * j.encoder for j in robot.joints])
+        self._a = [j.sign * j.encoder * 180.0 / math.pi for j in robot.joints]   # Python floats: hot path
+        self._b = [(j.offset + j.zero) * j.encoder for j in robot.joints]
+        self._measured = [0] * n   # newest POSITION ticks per joint (mirror of feedback.ticks)
         self._enc = np.array([j.encoder for j in robot.joints])
         self._joint_at: dict[tuple[int, int], int] = {(j.board, j.channel): i for i, j in enumerate(robot.joints)}
         lim = [sorted((j.ticks(j.q_min), j.ticks(j.q_max))) for j in robot.joints]
@@ -200,6 +201,7 @@ class BoardDriver:
         self._replies: dict[tuple[int, int], Reply] = {}
         self._vel_per_s = 1000.0
         self._acc_ticks = self._enc * can_cfg.accel_deg_s2
+        self._acc_wire = [velocity_move_accel(float(x), robot.vel_shift) for x in self._acc_ticks]
 
     # ---------------------------------------------------------------------------------------------------------
     # bring-up
@@ -372,24 +374,24 @@ class BoardDriver:
             return 0
         sent = 0
         look = self.cfg.lookahead_s
-        a, b = self._a, self._b
-        measured = self.feedback.ticks
+        a, b, measured = self._a, self._b, self._measured
+        lo, hi = self._min_ticks, self._max_ticks
         shift = self.robot.vel_shift
         codec = self.codec
         send = self.bus.send
+        position = self.mode == "position"
         for i, (board, ch) in enumerate(self._targets):
             qi, vi = float(q[i]), float(qdot[i])
             if not (math.isfinite(qi) and math.isfinite(vi)):
                 self.bad_commands += 1
-                qi, vi = (float(measured[i]) - b[i]) / a[i], 0.0
-            if self.mode == "position":
+                qi, vi = (measured[i] - b[i]) / a[i], 0.0
+            if position:
                 target = a[i] * (qi + vi * look) + b[i]
-                target = min(max(target, self._min_ticks[i]), self._max_ticks[i])
+                target = lo[i] if target < lo[i] else (hi[i] if target > hi[i] else target)
                 speed = max(abs(vi * a[i]), abs(target - measured[i]) / look)
                 msg = codec.position_move(board, ch, target, position_move_speed(speed))
             else:
-                msg = codec.velocity_move(board, ch, velocity_move_velocity(vi * a[i], shift),
-                                          velocity_move_accel(self._acc_ticks[i], shift))
+                msg = codec.velocity_move(board, ch, velocity_move_velocity(vi * a[i], shift), self._acc_wire[i])
             sent += send(msg)
         self.last_command_time = now
         return sent
@@ -398,10 +400,9 @@ class BoardDriver:
         """Zero velocity on every joint, staying enabled (G1 VELOCITY_MOVE 0, G2 STOP_TRAJECTORY)."""
         if not self.enabled:
             return
-        shift = self.robot.vel_shift
         for i, (board, ch) in enumerate(self._targets):
             if self.generation == "g1":
-                self._send(self.codec.velocity_move(board, ch, 0, velocity_move_accel(self._acc_ticks[i], shift)))
+                self._send(self.codec.velocity_move(board, ch, 0, self._acc_wire[i]))
             else:
                 self._send(self.codec.encode("STOP_TRAJECTORY", board, ch))
 
@@ -532,5 +533,6 @@ class BoardDriver:
         i = self._joint_at.get((board, ch))
         if i is not None:
             fb = self.feedback
+            self._measured[i] = ticks
             fb.ticks[i] = ticks
             fb.q[i] = (ticks - self._b[i]) / self._a[i]
