@@ -298,6 +298,7 @@ def test_feedback_velocity_status_pid_ages_and_rejections(channel: str, peer_fac
     peer.broadcast(0x1C3, bytes([0x08, 0, 0, 0, 0x02, 0x01]))           # STATUS board 12: overcurrent axis 0
     peer.broadcast(0x1B2, struct.pack("<hh", 1333, -17))                # PID_VAL board 11
     peer.broadcast(0x1B1, bytes(7))                                     # malformed POSITION
+    peer.broadcast(0x00B, bytes([0x1B, 0, 0, 0, 0, 1, 0]))              # another master commanding board 11
     peer.broadcast(0x1C1, struct.pack("<ii", 40000, -200000))          # POSITION board 12
     for _ in range(200):
         fb = driver.poll(6.0)
@@ -311,6 +312,7 @@ def test_feedback_velocity_status_pid_ages_and_rejections(channel: str, peer_fac
     assert list(fb.fault) == [0, 0, 0x08, 0] and list(fb.can_status) == [0, 0x02] and fb.any_fault
     assert list(fb.pid[:2]) == [1333, -17]
     assert fb.rejected == 1 and driver.codec.rejections() == {"WRONG_LENGTH": 1}
+    assert fb.foreign_commands == 1
     fb = driver.poll(6.5)
     assert fb.position_age_s[1] == pytest.approx(0.5) and fb.age_s[0] == pytest.approx(0.5)
     driver.close()

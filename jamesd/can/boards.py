@@ -40,7 +40,9 @@ import numpy as np
 
 from jamesd.can.bus import CanBus
 from jamesd.can.protocol import (
+    BootloaderRequest,
     Codec,
+    Command,
     DiscoveryReply,
     PidBroadcast,
     PositionBroadcast,
@@ -117,7 +119,8 @@ class Feedback:
     Per board (``boards`` order): ``last_rx`` / ``last_position`` (caller's clock at the newest frame / POSITION,
     -inf before the first), ``age_s`` / ``position_age_s`` (``now`` minus those, updated by poll),
     ``can_status`` and ``board_status`` (STATUS bytes).
-    ``frames`` / ``rejected`` count decoded and rejected frames; ``overflows`` the boards' OVERFLOW broadcasts.
+    ``frames`` / ``rejected`` count decoded and rejected frames; ``overflows`` the boards' OVERFLOW broadcasts;
+    ``foreign_commands`` commands to the boards sent by another node (a second master on the bus).
     """
 
     def __init__(self, n_joints: int, boards: tuple[int, ...]) -> None:
@@ -138,6 +141,7 @@ class Feedback:
         self.frames = 0
         self.rejected = 0
         self.overflows = 0
+        self.foreign_commands = 0
 
     @property
     def any_fault(self) -> bool:
@@ -494,11 +498,14 @@ class BoardDriver:
             fb.rejected += 1
             return m
         fb.frames += 1
-        board = m[0]  # every decoded type but Rejected/BootloaderRequest starts with the board
-        bi = self._board_index.get(board) if isinstance(board, int) else None
+        tm = type(m)
+        if tm is Command or tm is BootloaderRequest:  # a frame *to* a board: another master on the bus
+            fb.foreign_commands += 1
+            return m
+        board = m[0]  # every other decoded type starts with the sending board
+        bi = self._board_index.get(board)
         if bi is not None:
             fb.last_rx[bi] = now
-        tm = type(m)
         if tm is PositionBroadcast:
             self._axis(board, 0, m.ticks0)
             self._axis(board, 1, m.ticks1)
