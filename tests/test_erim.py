@@ -4,6 +4,7 @@ decrease the cost, parallel training, checkpoints/resume, and the jamesd-train c
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -186,3 +187,26 @@ def test_jamesd_train_end_to_end(tmp_path: Path) -> None:
     cert = meta["certificate"]
     assert cert["fh"]["n"] == 20 and cert["rh"]["n"] == 3
     assert json.loads(out.with_suffix(".json").read_text())["samples"] == 4000
+
+
+def test_jamesd_train_ctrl_c_saves_a_checkpoint_and_the_same_command_resumes(tmp_path: Path) -> None:
+    ckpt = tmp_path / "ck.npz"
+    out = tmp_path / "w.npz"
+    cmd = [sys.executable, "-m", "jamesd.planner.train_cli", "--preset", "paper", "--set", "N=3", "--set", "nu=3",
+           "--samples", "2e5", "--batch", "10", "--workers", "2", "--sync-every", "5", "--checkpoint", str(ckpt),
+           "--no-certify", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
+    proc.stderr.readline()  # the header line
+    proc.stderr.readline()  # the first progress line: training is running
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and ckpt.exists() and not out.exists()
+    with np.load(ckpt) as z:
+        done = int(z["step"])
+    assert 0 < done < 10_000
+    resumed = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    net = network.load(out)
+    assert net.meta["samples"] == 200_000 and net.meta["certificate"] is None

@@ -27,6 +27,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -484,7 +485,7 @@ def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, pro
     last_save = [t0]
     _STOP["flag"] = False
     old_handler = None
-    if threading_is_main():
+    if threading.current_thread() is threading.main_thread():  # signal handlers only there
         old_handler = signal.signal(signal.SIGINT, _on_sigint)
 
     def want_stop() -> bool:
@@ -515,6 +516,7 @@ def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, pro
                 pr.start()
                 procs.append(pr)
             W = cfg.workers
+            mean_cost = {"value": float("nan")}  # the workers' running costs, averaged at each sync
 
             def sync(step: int, cost: float) -> bool:
                 rows[0] = state
@@ -525,11 +527,11 @@ def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, pro
                 np.mean(rows[:W], axis=0, out=state)
                 costs = rows[W, 1:W + 1].copy()
                 barrier.wait(timeout=120)
-                sync.cost = float(np.mean(costs))  # type: ignore[attr-defined]
+                mean_cost["value"] = float(np.mean(costs))
                 return s
 
             k, cost = _run_blocks(p, cfg, 0, state, start_step, sync, on_block)
-            cost = getattr(sync, "cost", cost)
+            cost = mean_cost["value"]
             for pr in procs:
                 pr.join(timeout=60)
                 if pr.exitcode != 0:
@@ -550,16 +552,8 @@ def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, pro
         save_checkpoint(ckpt, state, k, elapsed, cost, ident)
     if not math.isfinite(cost):
         cost = cost0
-    bar.update(k * samples_per_step, 0.0, cost, force=False)
     return TrainResult(theta=state[:P].copy(), samples=k * samples_per_step, steps=k, seconds=elapsed,
                        running_cost=cost, completed=k >= cfg.steps)
-
-
-def threading_is_main() -> bool:
-    """True in the main thread of the main interpreter (where signal handlers may be installed)."""
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
 
 
 # --------------------------------------------------------------------------------------------------------------
