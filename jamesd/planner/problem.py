@@ -106,9 +106,11 @@ def step(xi: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
 # Cost
 
 def logcosh(x: np.ndarray) -> np.ndarray:
-    """log(cosh(x)), stable for large |x|."""
-    ax = np.abs(x)
-    return ax + np.log1p(np.exp(-2.0 * ax)) - np.log(2.0)
+    """log(cosh(x)), accurate to rounding for all x: no overflow for large |x| (``|x| + log1p(e^{−2|x|}) − ln 2``)
+    and no cancellation for small |x| (``log1p(2 sinh²(x/2))``)."""
+    ax = np.abs(np.asarray(x, dtype=float))
+    small = np.minimum(ax, 1.0)
+    return np.where(ax < 1.0, np.log1p(2.0 * np.sinh(0.5 * small) ** 2), ax + np.log1p(np.exp(-2.0 * ax)) - np.log(2.0))
 
 
 def control_cost(u: np.ndarray, alpha: float, beta: float) -> np.ndarray:
