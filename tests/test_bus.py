@@ -57,6 +57,20 @@ def test_send_failure_is_counted_not_raised() -> None:
     assert bus.recv(0.0) is None and bus.recv_errors == 1
 
 
+def test_own_echoes_are_dropped_when_the_interface_loops_them_back() -> None:
+    raw = can.Bus(interface="virtual", channel="bus-echo", receive_own_messages=True)
+    peer = can.Bus(interface="virtual", channel="bus-echo")
+    bus = CanBus(raw, drop_own_echo=True)
+    for d in (b"\x01", b"\x02"):
+        bus.send(can.Message(arbitration_id=0x00B, data=d, is_extended_id=False))
+    peer.send(can.Message(arbitration_id=0x0B0, data=b"\x01", is_extended_id=False))
+    got = bus.recv(1.0)
+    assert got is not None and got.arbitration_id == 0x0B0
+    assert bus.recv(0.05) is None and bus.echoes == 2 and bus.received == 1
+    bus.close()
+    peer.shutdown()
+
+
 def test_board_filters_pass_only_our_boards_frames() -> None:
     peer = can.Bus(interface="virtual", channel="bus-filt")
     with open_bus(_cfg("bus-filt"), filters=board_filters([11, 12], pc_address=0)) as bus:
@@ -89,3 +103,38 @@ def test_contradictory_options_are_refused(argv: list[str]) -> None:
     add_bus_arguments(p)
     with pytest.raises(ValueError, match="--can"):
         can_config_from_args(p.parse_args(argv), CanConfig())
+
+
+_NETNS_SCRIPT = r"""
+import sys, can
+from jamesd.can.bus import open_bus
+from jamesd.config import CanConfig
+cfg = CanConfig(interface="udp_multicast", channel="239.74.163.2")
+peer = can.Bus(interface="udp_multicast", channel="239.74.163.2")
+with open_bus(cfg, record=sys.argv[1]) as bus:
+    assert bus.send(can.Message(arbitration_id=0x00B, data=[0x07], is_extended_id=False))
+    got = peer.recv(2.0)
+    assert got is not None and got.arbitration_id == 0x00B, got
+    peer.send(can.Message(arbitration_id=0x0B0, data=[0x07, 0x01], is_extended_id=False))
+    reply = bus.recv(2.0)
+    assert reply is not None and bytes(reply.data) == bytes([7, 1]), reply
+    assert bus.echoes == 1, bus.echoes   # udp_multicast loops our own frame back: dropped
+peer.shutdown()
+print("ok")
+"""
+
+
+def test_udp_multicast_interface_in_a_private_network_namespace(tmp_path: Path) -> None:
+    """Any python-can interface: udp_multicast between two buses, only inside `unshare -rn` (loopback only)."""
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("unshare") is None or subprocess.run(["unshare", "-rn", "true"], capture_output=True).returncode:
+        pytest.skip("no unprivileged network namespaces here (unshare -rn)")
+    rec = tmp_path / "udp.log"
+    setup = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
+    cmd = setup + f"{sys.executable} -c '{_NETNS_SCRIPT}' {rec}"
+    out = subprocess.run(["unshare", "-rn", "sh", "-c", cmd], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+    assert [(f.arbitration_id, f.is_rx) for f in can.CanutilsLogReader(str(rec))] == [(0x00B, False), (0x0B0, True)]

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -23,6 +25,10 @@ import can
 from jamesd.config import CanConfig
 
 __all__ = ["BusError", "CanBus", "add_bus_arguments", "board_filters", "can_config_from_args", "open_bus"]
+
+
+# python-can interfaces that deliver a bus's own sent frames back to it
+_ECHOING_INTERFACES = frozenset({"udp_multicast"})
 
 
 class BusError(RuntimeError):
@@ -37,14 +43,17 @@ class CanBus:
         record: path of a candump-format log to write every frame in and out to (``None``: no recording).
         clock: wall clock (s) used to timestamp sent frames in the recording.
         label: channel name written in the recording (``can0``); sanitised to one word.
+        drop_own_echo: drop received copies of our own sent frames (interfaces that loop them back, e.g.
+            python-can's udp_multicast); they are counted in :attr:`echoes`.
 
     Attributes:
         sent, received: frames sent / received.
         send_errors, recv_errors: failed sends (bus full, bus-off, ...) / receive errors.
+        echoes: received copies of our own frames that were dropped (``drop_own_echo``).
     """
 
     def __init__(self, bus: can.BusABC, record: str | Path | None = None,
-                 clock: Callable[[], float] = time.time, label: str = "can0") -> None:
+                 clock: Callable[[], float] = time.time, label: str = "can0", drop_own_echo: bool = False) -> None:
         self.bus = bus
         self.clock = clock
         self.channel_name = "".join(c if c.isalnum() or c in "_-." else "_" for c in label) or "can0"
@@ -58,7 +67,9 @@ class CanBus:
         self.received = 0
         self.send_errors = 0
         self.recv_errors = 0
+        self.echoes = 0
         self.last_error: str = ""
+        self._pending: deque[tuple[int, bytes]] | None = deque(maxlen=256) if drop_own_echo else None
 
     def send(self, msg: can.Message, timeout: float | None = 0.0) -> bool:
         """Send one frame; ``False`` (counted, never raised) when the interface refuses it."""
@@ -69,6 +80,8 @@ class CanBus:
             self.last_error = f"send: {exc}"
             return False
         self.sent += 1
+        if self._pending is not None:
+            self._pending.append((msg.arbitration_id, bytes(msg.data)))
         if self._writer is not None:
             msg.is_rx = False
             msg.timestamp = self.clock()
@@ -77,19 +90,38 @@ class CanBus:
 
     def recv(self, timeout: float | None = 0.0) -> can.Message | None:
         """Receive one frame, waiting at most ``timeout`` s (0 = non-blocking); ``None`` when there is none."""
-        try:
-            msg = self.bus.recv(timeout=timeout)
-        except (can.CanError, OSError, ValueError) as exc:
-            self.recv_errors += 1
-            self.last_error = f"recv: {exc}"
-            return None
-        if msg is None:
-            return None
-        self.received += 1
-        if self._writer is not None:
-            msg.is_rx = True
-            self._writer.on_message_received(msg)
-        return msg
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                msg = self.bus.recv(timeout=timeout)
+            except (can.CanError, OSError, ValueError) as exc:
+                self.recv_errors += 1
+                self.last_error = f"recv: {exc}"
+                return None
+            if msg is None:
+                return None
+            if self._pending and self._is_echo(msg):
+                self.echoes += 1
+                if deadline is not None:
+                    timeout = max(0.0, deadline - time.monotonic())
+                continue
+            self.received += 1
+            if self._writer is not None:
+                msg.is_rx = True
+                self._writer.on_message_received(msg)
+            return msg
+
+    def _is_echo(self, msg: can.Message) -> bool:
+        """True when ``msg`` is one of the oldest few frames we sent (echoes come in order; some may be lost)."""
+        pending = self._pending
+        assert pending is not None
+        key = (msg.arbitration_id, bytes(msg.data))
+        for k, sent in enumerate(itertools.islice(pending, 8)):
+            if sent == key:
+                for _ in range(k + 1):
+                    pending.popleft()
+                return True
+        return False
 
     def drain(self) -> int:
         """Discard every frame already received (recorded if recording); returns how many."""
@@ -149,7 +181,7 @@ def open_bus(cfg: CanConfig, record: str | Path | None = None, filters: list[dic
             hint = (f" (is the interface up? `sudo ip link set {cfg.channel} up type can bitrate {cfg.bitrate}`)")
         raise BusError(f"cannot open CAN interface {cfg.interface!r} channel {cfg.channel!r}: "
                        f"{type(exc).__name__}: {exc}{hint}") from None
-    return CanBus(bus, record=record, label=str(cfg.channel))
+    return CanBus(bus, record=record, label=str(cfg.channel), drop_own_echo=cfg.interface in _ECHOING_INTERFACES)
 
 
 # --------------------------------------------------------------------------------------------------------------
