@@ -9,6 +9,7 @@ import itertools
 import math
 import struct
 import threading
+from pathlib import Path
 
 import can
 import numpy as np
@@ -327,3 +328,52 @@ def test_board_driver_brings_up_and_moves_the_emulated_arm(firmware: str) -> Non
     finally:
         pc.bus.shutdown()
         ebus.shutdown()
+
+
+_MC_CLIENT = """
+import can, sys, time
+bus = can.Bus(interface="udp_multicast", channel="239.74.163.2")
+deadline = time.monotonic() + 20
+reply = None
+while reply is None and time.monotonic() < deadline:
+    bus.send(can.Message(arbitration_id=0x00B, data=bytes([31]), is_extended_id=False))  # GET_P_GAIN, board 11
+    end = time.monotonic() + 0.2
+    while time.monotonic() < end:
+        m = bus.recv(0.05)
+        if m is not None and m.arbitration_id == 0x0B0:
+            reply = bytes(m.data)
+            break
+bus.shutdown()
+print("reply", reply.hex() if reply else None)
+sys.exit(0 if reply == bytes([31, 10, 0]) else 1)
+"""
+
+
+def _netns_available() -> bool:
+    import shutil
+    import subprocess
+
+    if not (shutil.which("unshare") and shutil.which("ip")):
+        return False
+    return subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _netns_available(), reason="needs `unshare -n` (a private network namespace)")
+def test_standalone_emulator_serves_another_process(tmp_path: Path) -> None:
+    """jamesd-emulator in one process, a python-can client in another, over udp_multicast on a private loopback."""
+    import subprocess
+    import sys
+
+    client = tmp_path / "client.py"
+    client.write_text(_MC_CLIENT)
+    script = (
+        "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo; "
+        f"{sys.executable} -m jamesd.emulator.cli --interface udp_multicast --channel 239.74.163.2 "
+        "--duration 25 --status-interval 0 & EMU=$!; "
+        f"{sys.executable} {client}; RC=$?; kill -TERM $EMU; wait $EMU; ERC=$?; echo emulator_rc=$ERC; exit $RC"
+    )
+    out = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "reply 1f0a00" in out.stdout
+    assert "emulator_rc=0" in out.stdout and "stopped after" in out.stdout
