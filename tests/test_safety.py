@@ -1,0 +1,214 @@
+"""The safety layer: uniform speed saturation, joint-limit clamp and deceleration margin, non-finite inputs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from jamesd.config import Config, ConfigError, SafetyConfig, from_dict
+from jamesd.safety import (
+    FAULT_COMMAND,
+    FAULT_DT,
+    FAULT_Q,
+    SafetyLayer,
+    SafetyResult,
+    limit_command,
+    velocity_bounds,
+)
+
+ROBOT = Config().robot
+Q_MIN = np.radians(ROBOT.q_min)
+Q_MAX = np.radians(ROBOT.q_max)
+Q_MID = 0.5 * (Q_MIN + Q_MAX)
+QD_MAX = math.radians(25.0)
+MARGIN = math.radians(5.0)
+DT = 0.01
+
+
+@pytest.fixture
+def layer() -> SafetyLayer:
+    return SafetyLayer(SafetyConfig(), Q_MIN, Q_MAX)
+
+
+def test_defaults_are_25_deg_s_and_5_deg(layer):
+    assert layer.qd_max == pytest.approx(QD_MAX)
+    assert layer.margin == pytest.approx(MARGIN)
+
+
+def test_small_command_far_from_limits_passes_unchanged(layer):
+    cmd = np.array([0.1, -0.2, 0.05, 0.3])
+    res = layer.apply(Q_MID, cmd, DT)
+    np.testing.assert_array_equal(res.qdot, cmd)
+    assert not res.saturated and res.scale == 1.0 and res.limited == 0 and res.fault is None
+
+
+def test_fast_command_is_scaled_uniformly_keeping_its_direction(layer):
+    cmd = np.array([2.0, -1.0, 0.5, 0.0])  # rad/s, far above 25 deg/s
+    res = layer.apply(Q_MID, cmd, DT)
+    assert np.max(np.abs(res.qdot)) == pytest.approx(QD_MAX)
+    np.testing.assert_allclose(res.qdot, cmd * (QD_MAX / 2.0))  # same direction, not per-joint clipping
+    assert res.saturated and res.scale == pytest.approx(QD_MAX / 2.0) and res.limited == 0
+    assert layer.n_saturated == 1
+
+
+def test_configured_speed_below_the_ceiling_is_used_and_above_is_refused():
+    slow = SafetyLayer(SafetyConfig(qd_max_deg_s=10.0), Q_MIN, Q_MAX)
+    res = slow.apply(Q_MID, np.array([1.0, 0, 0, 0]), DT)
+    assert res.qdot[0] == pytest.approx(math.radians(10.0))
+    with pytest.raises(ValueError, match="qd_max_deg_s"):
+        SafetyLayer(SafetyConfig(qd_max_deg_s=30.0), Q_MIN, Q_MAX)
+    with pytest.raises(ConfigError, match=r"safety\.qd_max_deg_s"):
+        from_dict({"safety": {"qd_max_deg_s": 26.0}})
+
+
+def test_joint_at_its_limit_stops_only_that_joint(layer):
+    q = Q_MID.copy()
+    q[1] = Q_MAX[1]
+    cmd = np.array([0.1, 0.2, -0.1, 0.1])
+    res = layer.apply(q, cmd, DT)
+    assert res.qdot[1] == 0.0
+    np.testing.assert_array_equal(res.qdot[[0, 2, 3]], cmd[[0, 2, 3]])
+    assert res.limited == 0b0010 and res.limited_joints() == (1,) and res.saturated
+
+
+def test_joint_at_its_limit_may_move_back_inward(layer):
+    q = Q_MID.copy()
+    q[3] = Q_MIN[3]
+    res = layer.apply(q, np.array([0.0, 0.0, 0.0, 0.2]), DT)
+    assert res.qdot[3] == pytest.approx(0.2) and res.limited == 0
+
+
+@pytest.mark.parametrize("side", ["min", "max"])
+def test_joint_outside_its_range_only_moves_back_inward(layer, side):
+    q = Q_MID.copy()
+    q[2] = Q_MIN[2] - 0.3 if side == "min" else Q_MAX[2] + 0.3
+    inward = 1.0 if side == "min" else -1.0
+    out = layer.apply(q, np.array([0.0, 0.0, -inward * 0.2, 0.0]), DT)
+    assert out.qdot[2] == 0.0 and out.limited == 0b0100
+    back = layer.apply(q, np.array([0.0, 0.0, inward * 0.2, 0.0]), DT)
+    assert back.qdot[2] == pytest.approx(inward * 0.2) and back.limited == 0
+
+
+def test_outward_speed_inside_the_margin_is_proportional_to_the_distance(layer):
+    for frac in (1.0, 0.5, 0.1, 0.01):
+        q = Q_MID.copy()
+        q[0] = Q_MAX[0] - frac * MARGIN
+        res = layer.apply(q, np.array([10.0, 0.0, 0.0, 0.0]), DT)
+        assert res.qdot[0] == pytest.approx(min(QD_MAX * frac, frac * MARGIN / DT), rel=1e-9)
+
+
+def test_full_speed_approach_decelerates_and_never_crosses_the_limit(layer):
+    # one joint pushed outward at full speed for 3 s, at 5 and 20 ms
+    for dt in (0.005, 0.02):
+        q = Q_MID.copy()
+        q[0] = Q_MAX[0] - 3 * MARGIN
+        speeds = []
+        for _ in range(round(3.0 / dt)):
+            res = layer.apply(q, np.array([1.0, 0.0, 0.0, 0.0]), dt)
+            q = q + res.qdot * dt
+            assert q[0] <= Q_MAX[0]
+            speeds.append(res.qdot[0])
+        speeds = np.array(speeds)
+        assert speeds[0] == pytest.approx(QD_MAX)
+        assert np.all(np.diff(speeds) <= 1e-15)  # never accelerates toward the limit
+        assert Q_MAX[0] - q[0] < 1e-5  # and gets there (exponentially, rate qd_max/margin = 5/s)
+
+
+def test_a_long_hold_time_still_cannot_cross_the_limit(layer):
+    q = Q_MID.copy()
+    q[2] = Q_MAX[2] - math.radians(0.1)  # inside the margin
+    res = layer.apply(q, np.array([0.0, 0.0, 5.0, 0.0]), 0.5)
+    assert q[2] + res.qdot[2] * 0.5 <= Q_MAX[2]
+
+
+def test_zero_margin_only_prevents_crossing():
+    layer = SafetyLayer(SafetyConfig(limit_margin_deg=0.0), Q_MIN, Q_MAX)
+    q = Q_MID.copy()
+    q[0] = Q_MAX[0] - 0.001
+    res = layer.apply(q, np.array([0.3, 0.0, 0.0, 0.0]), DT)
+    assert res.qdot[0] == pytest.approx(0.001 / DT)
+
+
+def test_limit_clamp_comes_before_scaling(layer):
+    # joint 1 is stopped by its limit; the others are scaled for their own speeds only
+    q = Q_MID.copy()
+    q[1] = Q_MAX[1]
+    res = layer.apply(q, np.array([0.2, 5.0, -0.1, 0.0]), DT)
+    np.testing.assert_allclose(res.qdot, [0.2, 0.0, -0.1, 0.0])
+    assert res.scale == 1.0 and res.limited == 0b0010
+
+
+@pytest.mark.parametrize(("where", "fault"), [("q", FAULT_Q), ("cmd", FAULT_COMMAND)])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_input_gives_zero_command_and_a_fault(layer, where, fault, bad):
+    q, cmd = Q_MID.copy(), np.full(4, 0.1)
+    (q if where == "q" else cmd)[2] = bad
+    res = layer.apply(q, cmd, DT)
+    np.testing.assert_array_equal(res.qdot, np.zeros(4))
+    assert res.fault == fault and res.saturated and res.scale == 0.0
+    assert layer.n_faults == 1 and layer.last_fault == fault
+    ok = layer.apply(Q_MID, np.full(4, 0.1), DT)  # recovers on the next good tick; the fault stays visible
+    assert ok.fault is None and layer.last_fault == fault
+    layer.clear_fault()
+    assert layer.last_fault is None and layer.n_faults == 1
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.01, math.nan, math.inf])
+def test_bad_period_gives_zero_command_and_a_fault(layer, dt):
+    res = layer.apply(Q_MID, np.full(4, 0.1), dt)
+    np.testing.assert_array_equal(res.qdot, np.zeros(4))
+    assert res.fault == FAULT_DT
+
+
+def test_wrong_length_is_a_fault_not_an_exception():
+    res = limit_command(np.zeros(3), np.zeros(4), DT, Q_MIN, Q_MAX, QD_MAX, MARGIN)
+    assert res.fault == FAULT_Q
+    res = limit_command(Q_MID, np.zeros(5), DT, Q_MIN, Q_MAX, QD_MAX, MARGIN)
+    assert res.fault == FAULT_COMMAND
+
+
+def test_result_is_reused_and_the_pure_function_matches_the_layer(layer):
+    rng = np.random.default_rng(3)
+    first = layer.apply(Q_MID, np.zeros(4), DT)
+    buf = first.qdot
+    for _ in range(200):
+        q = rng.uniform(Q_MIN - 0.2, Q_MAX + 0.2)
+        cmd = rng.normal(size=4)
+        res = layer.apply(q, cmd, DT)
+        assert res is first and res.qdot is buf
+        pure = limit_command(q, cmd, DT, Q_MIN, Q_MAX, QD_MAX, MARGIN, SafetyResult())
+        np.testing.assert_array_equal(pure.qdot, res.qdot)
+        assert (pure.saturated, pure.scale, pure.limited) == (res.saturated, res.scale, res.limited)
+
+
+def test_velocity_bounds_are_the_intervals_the_clamp_uses(layer):
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        q = rng.uniform(Q_MIN - 0.05, Q_MAX + 0.05)
+        lo, hi = layer.bounds(q, DT)
+        assert all(a <= 0.0 <= b for a, b in zip(lo, hi, strict=True))
+        # a command at the bounds (scaled below qd_max) passes the clamp untouched
+        cmd = np.where(rng.random(4) < 0.5, lo, hi)
+        cmd = np.where(np.isfinite(cmd), cmd, 0.0)
+        cmd = cmd * min(1.0, QD_MAX / max(np.max(np.abs(cmd)), 1e-300))
+        res = layer.apply(q, cmd, DT)
+        assert res.limited == 0
+        # anything beyond a finite bound is clamped to it
+        over = np.where(np.isfinite(hi), np.asarray(hi) + 0.1, 0.0)
+        res = layer.apply(q, over, DT)
+        for i in range(4):
+            if math.isfinite(hi[i]) and over[i] > 0:
+                assert res.qdot[i] <= hi[i] + 1e-15
+    assert velocity_bounds([math.nan, 0, 0, 0], DT, Q_MIN, Q_MAX, QD_MAX, MARGIN)[1][0] == 0.0
+    assert velocity_bounds(Q_MID.tolist(), math.nan, Q_MIN, Q_MAX, QD_MAX, MARGIN) == ([0.0] * 4, [0.0] * 4)
+
+
+def test_bad_limits_are_refused_at_construction():
+    with pytest.raises(ValueError, match="q_min must be below"):
+        SafetyLayer(SafetyConfig(), Q_MAX, Q_MIN)
+    with pytest.raises(ValueError, match="4 finite"):
+        SafetyLayer(SafetyConfig(), Q_MIN[:3], Q_MAX[:3])
+    with pytest.raises(ValueError, match="4 finite"):
+        SafetyLayer(SafetyConfig(), np.full(4, math.nan), Q_MAX)
