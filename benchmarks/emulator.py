@@ -104,7 +104,7 @@ def part_costs(gen: str, elastic: bool, n: int = 3000) -> dict[str, float]:
         out: dict[str, float] = {}
         t = time.perf_counter()
         for _ in range(n):
-            board.tick_1ms(ticks[0], ticks[1])
+            board.tick_1ms(ticks[:2])
         out["firmware, one board (2 axes holding)"] = (time.perf_counter() - t) / n * 1e6
         t = time.perf_counter()
         for _ in range(n):

@@ -125,6 +125,22 @@ def test_elastic_tendons_let_the_link_lag_the_motor() -> None:
     assert results[True] > 10 * results[False] and results[True] > 0.2  # tendon: the link lags the motor
 
 
+def test_real_time_run_keeps_pace_and_view_needs_a_display(monkeypatch: pytest.MonkeyPatch,
+                                                           caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    bus = can.Bus(interface="virtual", channel=f"emu-{next(_channels)}")
+    try:
+        emu = Emulator(ROBOT, bus, view=True)
+        with caplog.at_level("WARNING"):
+            emu.run(threading.Event(), duration_s=0.3)
+        assert "needs a display" in caplog.text
+        assert 0.25 <= emu.now_s <= 0.302  # one cycle per millisecond of wall time
+        assert emu.stats.skipped_ms == 0
+    finally:
+        bus.shutdown()
+
+
 # ------------------------------------------------------------------------------------------------------------
 # Faults, each observed on the bus
 

@@ -531,3 +531,28 @@ def test_g2_broadcast_lengths(g2: Pc) -> None:
         assert all(len(d) == spec.length for _, d in frames), name
         if name != "STATUS":
             assert all(ms % 5 == spec.slot for ms, _ in frames), name
+
+
+def test_board_firmware_is_pure_and_usable_alone() -> None:
+    """handle_frame -> replies, tick_1ms(encoders) -> (pwm, frames): no bus, no clock."""
+    from jamesd.emulator.firmware import BoardFirmware
+
+    def drive(fw: BoardFirmware) -> list[object]:
+        trace: list[object] = []
+        assert fw.handle_frame(0x00B, bytes([code("GET_TLIM")])) == [(0x0B0, bytes([code("GET_TLIM"), 0, 0]))]
+        assert fw.handle_frame(0x00C, bytes([code("GET_TLIM")])) == []  # not its address
+        for name, payload in (("SET_TLIM", struct.pack("<h", 1333)), ("SET_BCAST_POLICY", struct.pack("<I", 3)),
+                              ("ENABLE_PWM_PAD", b""), ("CONTROLLER_RUN", b""),
+                              ("POSITION_MOVE", struct.pack("<ih", 900, 500))):
+            fw.receive(0x00B, bytes([code(name)]) + payload)
+        for k in range(30):
+            pwm, frames = fw.tick_1ms((1000 + k, -5))
+            trace.append((tuple(pwm), tuple(fw.bridge), tuple(frames)))
+        return trace
+
+    a, b = drive(BoardFirmware(11)), drive(BoardFirmware(11))
+    assert a == b
+    pwm0 = [t[0][0] for t in a]
+    assert pwm0[0] != 0 and all(p <= 0 for p in pwm0[1:])  # moving 1 tick/ms away from a target below: pushes back
+    assert all(t[1] == (True, False) for t in a)
+    assert sum(1 for t in a for f in t[2] if f[0] == 0x1B1) == 6  # POSITION every 5 ms

@@ -17,6 +17,7 @@ Two ways to run it:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import random
@@ -81,7 +82,7 @@ class Emulator:
         elastic: model the tendons (series spring-damper between motor and link).
         start_q_deg: start posture, model degrees (default: the configuration's ``start_q_deg``).
         motor: the motor model (default :class:`MotorModel`).
-        arm_options: further physics options (``elastic`` above overrides its field).
+        arm_options: further physics options (``elastic=True`` above turns its ``elastic`` on).
         board_phases: broadcast slot phase (0..4) per board address (default 0 for all).
         view: open MuJoCo's passive viewer in :meth:`run` when a display exists.
 
@@ -103,8 +104,8 @@ class Emulator:
         self.faults = FaultConfig.parse(faults, tuple(j.name for j in robot.joints)) if isinstance(faults, str) \
             else (faults or FaultConfig())
         opts = arm_options or ArmOptions()
-        if elastic != opts.elastic:
-            opts = ArmOptions(**{**opts.__dict__, "elastic": elastic})
+        if elastic and not opts.elastic:
+            opts = dataclasses.replace(opts, elastic=True)
         self.arm = ArmPhysics(robot, motor=motor, options=opts, start_q_deg=start_q_deg)
         phases = board_phases or {}
         self.boards: dict[int, BoardFirmware] = {
@@ -226,8 +227,7 @@ class Emulator:
                 a0, a1 = board.axes
                 a0.current = currents[j0] if j0 >= 0 else 0
                 a1.current = currents[j1] if j1 >= 0 else 0
-            frames = board.tick_1ms(ticks[j0] if j0 >= 0 else 0, ticks[j1] if j1 >= 0 else 0)
-            pwm = board.pwm
+            pwm, frames = board.tick_1ms((ticks[j0] if j0 >= 0 else 0, ticks[j1] if j1 >= 0 else 0))
             bridge = board.bridge
             if j0 >= 0:
                 arm.set_drive(j0, pwm[0], bridge[0])

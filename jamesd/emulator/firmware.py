@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import struct
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from jamesd.can.tables import CommandSpec, load_tables
 
@@ -433,10 +433,12 @@ class BoardFirmware:
             self._execute(arbitration_id, bytes(data))
         return out
 
-    def tick_1ms(self, ticks0: int, ticks1: int) -> list[Frame]:
-        """One 1 kHz control cycle with the two encoder readings (ticks); returns the frames sent this cycle.
+    def tick_1ms(self, encoder_ticks: Sequence[int]) -> tuple[list[int], list[Frame]]:
+        """One 1 kHz control cycle with the two encoder readings (ticks).
 
-        After the call, ``pwm`` holds the two PWM outputs (counts) and ``bridge`` the output-stage states.
+        Returns ``(pwm, frames)``: the two PWM outputs (counts; 0 when the bridge is off or the axis idle — the
+        same list object every cycle, also ``self.pwm``) and the frames sent this cycle. ``self.bridge`` tells
+        whether each H-bridge output stage is on (off = open winding).
         """
         self._out = out = []
         rx = self.rx
@@ -445,12 +447,12 @@ class BoardFirmware:
             if not self._execute(ident, data):
                 break  # an unknown command code returns from can_interface(): the rest waits a cycle
         a0, a1 = self.axes
-        self._axis_cycle(a0, ticks0, 0)
-        self._axis_cycle(a1, ticks1, 1)
+        self._axis_cycle(a0, encoder_ticks[0], 0)
+        self._axis_cycle(a1, encoder_ticks[1], 1)
         if self.mask:
             self._broadcast(out)
         self.counter = self.counter + 1 if self.counter < SYNCHRO_STEPS - 1 else 0
-        return out
+        return self.pwm, out
 
     def raise_fault(self, axis: int, bits: int) -> None:
         """Assert hardware fault bits on an axis (fault injection). Over-current also trips the axis off."""
@@ -585,8 +587,8 @@ class BoardFirmware:
         elif c == 1:
             if mask & 0x02:
                 if self.g2:
-                    duty0 = a0.pid * 100 // PWM_MODULUS
-                    duty1 = a1.pid * 100 // PWM_MODULUS
+                    duty0 = int(a0.pid * 100 / PWM_MODULUS)  # duty %, truncated like the C division
+                    duty1 = int(a1.pid * 100 / PWM_MODULUS)
                     out.append((base | BCAST_PID_VAL, _H4.pack(a0.pid, a1.pid, duty0, duty1)))
                 else:
                     out.append((base | BCAST_PID_VAL, _H2.pack(a0.pid, a1.pid)))
