@@ -401,6 +401,48 @@ def mpc_closed_loop(xi0: np.ndarray, steps: int, preset: Preset, solver: ExactSo
     return ClosedLoop(xs, us, cost, iters, time.perf_counter() - t0)
 
 
+@dataclass
+class ReachMetrics:
+    """Step response of a closed loop toward a still target (one run).
+
+    Attributes:
+        closure: fraction of the initial distance closed at each requested time (1 = at the target).
+        time_within_s: first time after which the hand stays within ``tol_m`` of the target (inf if never) (s).
+        overshoot_m: largest excursion beyond the target along the initial direction (m).
+        peak_speed_m_s: largest hand speed ‖ξ_v‖ (target still) (m/s).
+        peak_accel_m_s2: largest |u| component (m/s²).
+        final_error_m: distance to the target at the end of the run (m).
+    """
+
+    closure: dict[float, float]
+    time_within_s: float
+    overshoot_m: float
+    peak_speed_m_s: float
+    peak_accel_m_s2: float
+    final_error_m: float
+
+
+def reach_metrics(xi: np.ndarray, u: np.ndarray, dt: float, *, times: tuple[float, ...] = (1.0, 2.0, 3.0),
+                  tol_m: float = 0.01) -> ReachMetrics:
+    """Metrics of one run xi [T+1, 6], u [T, 3] with step dt (s) that starts at rest or moving, target still."""
+    e = xi[:, POS]
+    err = np.linalg.norm(e, axis=1)
+    d0 = err[0]
+    if d0 <= 0:
+        raise ValueError("the run starts at the target")
+    closure = {t: float(1.0 - err[round(t / dt)] / d0) for t in times if round(t / dt) < len(err)}
+    outside = np.flatnonzero(err > tol_m)
+    if len(outside) == 0:
+        t_in = 0.0
+    elif outside[-1] == len(err) - 1:
+        t_in = float("inf")
+    else:
+        t_in = float((outside[-1] + 1) * dt)
+    along = e @ (e[0] / d0)
+    return ReachMetrics(closure, t_in, float(max(0.0, -along.min())),
+                        float(np.linalg.norm(xi[:, VEL], axis=1).max()), float(np.abs(u).max()), float(err[-1]))
+
+
 class ExactStagePolicy:
     """The exact FH-optimal feedback law of every stage, as a ``mu_stage(i, xi)`` callable.
 

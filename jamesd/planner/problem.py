@@ -66,7 +66,24 @@ class Preset:
 
 PAPER = Preset(name="paper")
 
-PRESETS: dict[str, Preset] = {"paper": PAPER}
+# The daemon's default. Same cost structure as the paper (log-cosh control cost + diagonal quadratic errors), same
+# N, dt, ν and sampling ranges; only the weights and the bound differ. Under exact receding-horizon control the
+# paper's weights (velocity errors weighed 80× the position errors at every one of the 60 steps, over a 1.2 s
+# horizon) make moving cost more than it gains: the hand creeps at ~7 mm/s and closes ~7 % of a 0.30 m x/y
+# distance in 3 s. `reach` weighs mainly the end of the horizon (VN, position 10× velocity), keeps a small running
+# pull, and bounds the hand acceleration to 0.3 m/s², which shapes an accelerate-then-brake profile: a still
+# target 0.30 m away (any direction) is within 1 cm after 2.2–2.3 s, ≤ 1.1 mm overshoot, peak hand speed
+# 0.23 m/s (the analysis and the tables are in weights/README.md).
+REACH = Preset(
+    name="reach",
+    alpha=0.02,
+    beta=50.0,
+    V=(0.1, 0.01) * 3,
+    VN=(500.0, 50.0) * 3,
+    U=0.3,
+)
+
+PRESETS: dict[str, Preset] = {"paper": PAPER, "reach": REACH}
 
 
 def get_preset(name: str) -> Preset:
