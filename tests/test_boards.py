@@ -393,3 +393,30 @@ def test_steps_out_of_order_are_refused() -> None:
         driver.configure()
     assert driver.command(np.zeros(4), np.zeros(4), 0.0) == 0   # not enabled: nothing sent
     bus.close()
+
+
+def test_probe_reports_without_enabling(channel: str, peer_factory, capsys) -> None:
+    import io
+
+    from jamesd.can import probe
+
+    peer = peer_factory(gen="g1")
+    out = io.StringIO()
+    assert probe.main(["--can-interface", "virtual", "--can-channel", channel, "--seconds", "0.02"], out=out) == 0
+    text = out.getvalue()
+    assert "board 11: g1 firmware, type 2DC, VERSION 0x0112" in text and "board 12:" in text
+    robot = RobotConfig()
+    j3 = robot.joints[3]
+    assert f"{j3.q_from_ticks(START_TICKS[12][1]):.2f}" in text.splitlines()[6]
+    assert "OUTSIDE" not in text
+    sent = [d[0] & 0x7F for a, d in _wait_log(peer, 1) if a >> 8 == 0]
+    assert not {1, 5, 9} & set(sent)                       # never enabled
+    assert sent[-2:] == [73, 73]                           # broadcast masks cleared on exit
+
+
+def test_probe_names_a_silent_board(channel: str, peer_factory, capsys) -> None:
+    from jamesd.can import probe
+
+    peer_factory(gen="g1", silent=(11,))
+    assert probe.main(["--can-interface", "virtual", "--can-channel", channel, "--seconds", "0"]) == 1
+    assert "board 11 did not answer bootloader discovery" in capsys.readouterr().err
