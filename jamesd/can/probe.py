@@ -48,7 +48,8 @@ def report(driver: BoardDriver, out: TextIO) -> None:
 
 def main(argv: list[str] | None = None, out: TextIO = sys.stdout) -> int:
     """Entry point; returns the exit status (0 ok, 1 the bus or a board failed, 2 bad configuration)."""
-    ap = argparse.ArgumentParser(prog="jamesd-boards", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="jamesd-boards", description="Fingerprint and configure James's boards and "
+                                 "print their positions, limits and faults, without enabling them.")
     ap.add_argument("--config", metavar="FILE", help="configuration TOML (default: James's defaults)")
     ap.add_argument("--seconds", type=float, default=0.2, help="how long to read the broadcasts (s)")
     add_bus_arguments(ap)
