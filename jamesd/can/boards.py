@@ -200,6 +200,7 @@ class BoardDriver:
         self.enabled = False
         self.bad_commands = 0
         self.last_command_time = -math.inf
+        self._speed_cap = [math.inf] * n  # POSITION_MOVE speed ceiling per joint (ticks/s), set_speed_limit()
         self._probe = Codec("g2", robot.pc_address, boards=self.boards, tables=self.tables)
         self.codec = self._probe
         self._replies: dict[tuple[int, int], Reply] = {}
@@ -370,7 +371,8 @@ class BoardDriver:
     def command(self, qdot: np.ndarray, q: np.ndarray, now: float) -> int:
         """Send each joint's command: ``q`` (model rad) and ``qdot`` (rad/s), already limited by the safety layer.
 
-        Position streaming: POSITION_MOVE to ``q + qdot·T_look`` at ``max(|qdot|, |target − measured|/T_look)``;
+        Position streaming: POSITION_MOVE to ``q + qdot·T_look`` at ``max(|qdot|, |target − measured|/T_look)``
+        (capped by :meth:`set_speed_limit`);
         velocity mode: VELOCITY_MOVE ``qdot``. A non-finite joint value holds that joint (counted in
         :attr:`bad_commands`). Returns the number of frames the bus accepted.
         """
@@ -384,6 +386,7 @@ class BoardDriver:
         codec = self.codec
         send = self.bus.send
         position = self.mode == "position"
+        cap = self._speed_cap
         for i, (board, ch) in enumerate(self._targets):
             qi, vi = float(q[i]), float(qdot[i])
             if not (math.isfinite(qi) and math.isfinite(vi)):
@@ -392,13 +395,20 @@ class BoardDriver:
             if position:
                 target = a[i] * (qi + vi * look) + b[i]
                 target = lo[i] if target < lo[i] else (hi[i] if target > hi[i] else target)
-                speed = max(abs(vi * a[i]), abs(target - measured[i]) / look)
+                speed = min(max(abs(vi * a[i]), abs(target - measured[i]) / look), cap[i])
                 msg = codec.position_move(board, ch, target, position_move_speed(speed))
             else:
                 msg = codec.velocity_move(board, ch, velocity_move_velocity(vi * a[i], shift), self._acc_wire[i])
             sent += send(msg)
         self.last_command_time = now
         return sent
+
+    def set_speed_limit(self, qd_max_rad_s: float) -> None:
+        """Never send a POSITION_MOVE speed above ``qd_max_rad_s`` (rad/s, e.g. the safety saturation) on any joint.
+
+        Without it the catch-up term ``|target − measured|/T_look`` can exceed the saturation when the arm lags.
+        """
+        self._speed_cap = [abs(qd_max_rad_s * ai) for ai in self._a]
 
     def halt(self) -> None:
         """Zero velocity on every joint, staying enabled (G1 VELOCITY_MOVE 0, G2 STOP_TRAJECTORY)."""
