@@ -179,3 +179,14 @@ def test_codec_uses_the_configured_pc_address() -> None:
     assert isinstance(got, Reply) and got.value("tlim") == 1333
     stray = codec.decode(can.Message(arbitration_id=0x0B0, data=[43, 0x35, 0x05], is_extended_id=False))
     assert isinstance(stray, Rejected) and stray.reason is Reject.NOT_ADDRESSED
+
+
+def test_commands_to_boards_that_are_not_ours_are_not_addressed_to_us() -> None:
+    codec = Codec("g1", boards=(11, 12))
+    to_hand = codec.decode(can.Message(arbitration_id=0x009, data=[0x05], is_extended_id=False))
+    assert isinstance(to_hand, Rejected) and to_hand.reason is Reject.NOT_ADDRESSED
+    assert isinstance(codec.decode(can.Message(arbitration_id=0x00B, data=[0x05], is_extended_id=False)), Command)
+    everyone = codec.decode(can.Message(arbitration_id=0x70F, data=[0xFF], is_extended_id=False))
+    assert not isinstance(everyone, Rejected)
+    other = codec.decode(can.Message(arbitration_id=0x709, data=[0xFF], is_extended_id=False))
+    assert isinstance(other, Rejected) and other.reason is Reject.NOT_ADDRESSED

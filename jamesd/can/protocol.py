@@ -232,7 +232,7 @@ class Reject(enum.IntEnum):
     EXTENDED_ID = 0       #: 29-bit identifier: the boards speak CAN 2.0A only
     NOT_DATA = 1          #: remote or error frame
     FOREIGN_CLASS = 2     #: a message class this codec does not handle (analog sensors, skin, ...)
-    NOT_ADDRESSED = 3     #: class 0/7 frame between other nodes
+    NOT_ADDRESSED = 3     #: class 0/7 frame between other nodes (or from the PC address to a board not ours)
     FOREIGN_SOURCE = 4    #: from a board that is not ours
     UNKNOWN_CODE = 5      #: command code unknown in this generation
     UNKNOWN_TYPE = 6      #: broadcast type unknown in this generation
@@ -484,6 +484,8 @@ class Codec:
             self.decoded += 1
             return Reply(src, channel, spec.name, d0, layout.struct.unpack_from(data, 1), layout.fields)
         if src == self.pc_address and dst != self.pc_address:
+            if self._boards is not None and dst not in self._boards:
+                return self._reject(Reject.NOT_ADDRESSED, msg)
             layout = spec.request
             if len(data) != 1 + layout.size:
                 return self._reject(Reject.WRONG_LENGTH, msg)
@@ -496,6 +498,8 @@ class Codec:
         if not data:
             return self._reject(Reject.EMPTY, msg)
         if src == self.pc_address and dst != self.pc_address:
+            if self._boards is not None and dst not in self._boards and dst != self.tables.broadcast_address:
+                return self._reject(Reject.NOT_ADDRESSED, msg)
             self.decoded += 1
             return BootloaderRequest(src, dst, data[0], bytes(data))
         if dst != self.pc_address:
