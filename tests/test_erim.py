@@ -91,6 +91,19 @@ def test_gradient_through_the_full_chain_wrt_initial_state() -> None:
             assert chain.lam0[s, j] == pytest.approx(num, rel=1e-6, abs=1e-6)
 
 
+def test_single_precision_chain_matches_the_double_precision_gradient() -> None:
+    p = PAPER.replace(name="chain", N=20, nu=10)
+    theta = _theta(p, seed=11)
+    xi0 = sample_states(np.random.default_rng(12), 16, p)
+    g64, g32 = np.zeros_like(theta), np.zeros_like(theta)
+    c64, c32 = erim.Chain(p, 16), erim.Chain(p, 16, np.float32)
+    c64.loss_grad(theta, xi0, g64)
+    c32.loss_grad(theta, xi0, g32)
+    assert g32.dtype == np.float64 and c32.X.dtype == np.float32
+    np.testing.assert_allclose(g32, g64, rtol=0, atol=1e-5 * np.abs(g64).max())
+    np.testing.assert_allclose(c32.cost(), c64.cost(), rtol=1e-5)
+
+
 def test_random_direction_derivative_of_the_paper_sized_chain() -> None:
     p = PAPER
     theta = _theta(p, seed=6)
@@ -103,11 +116,12 @@ def test_random_direction_derivative_of_the_paper_sized_chain() -> None:
     assert float(grad @ d) == pytest.approx(num, rel=1e-6)
 
 
-@pytest.mark.parametrize("optimizer,lr", [("adam", 3e-3), ("sgd", 3e-4)])
-def test_training_decreases_the_heldout_cost(optimizer: str, lr: float) -> None:
+@pytest.mark.parametrize("optimizer,lr,precision", [("adam", 3e-3, "float64"), ("sgd", 3e-4, "float64"),
+                                                    ("adam", 3e-3, "float32")])
+def test_training_decreases_the_heldout_cost(optimizer: str, lr: float, precision: str) -> None:
     p = PAPER.replace(name="small", N=10, nu=8)
     cfg = erim.TrainConfig(samples=20_000, batch=20, optimizer=optimizer, lr=lr, lr_final=lr / 10, workers=1,
-                           seed=3)
+                           seed=3, precision=precision)
     before = erim.heldout_cost(erim.init_params(p.N, p.nu, np.random.default_rng([3, 0])), p, n=500)
     result = erim.train(p, cfg)
     after = erim.heldout_cost(result.theta, p, n=500)

@@ -86,49 +86,52 @@ class Chain:
     ``loss_grad(theta, xi0, grad)`` runs the forward phase and the backward recursion and writes ∂J̄/∂θ (J̄ = the
     batch-mean cost) into ``grad``; buffers are reused between calls, so one Chain serves one batch size.
 
-    Speed (one step is ~11 numpy calls per stage, dominated by call overhead and exp): tanh is evaluated as
-    ``tanh(a) = 2σ(2a) − 1`` with the logistic ufunc σ (scipy's expit; numpy's float64 tanh is not vectorised on
-    this class of CPU and costs ~3× more), and the biases, the factors 2 and the affine map from σ to tanh are
-    folded into augmented weight matrices, so a stage's forward pass is dot, σ, dot, σ, dynamics.
+    Speed (one step is ~13 numpy calls per stage, dominated by call overhead and exp): tanh is evaluated as
+    ``tanh(a) = 2σ(2a) − 1`` with the logistic σ (numpy's float64 tanh is not vectorised on this class of CPU and
+    costs ~3× more than exp), and the biases, the factors 2 and the affine map from σ to tanh are folded into
+    augmented weight matrices, so a stage's forward pass is product, σ, product, σ, dynamics. ``dtype=float32``
+    runs the chain in single precision (parameters, optimiser and gradients stay float64): ~1.3× faster here.
     """
 
-    def __init__(self, p: Preset, batch: int) -> None:
+    def __init__(self, p: Preset, batch: int, dtype: type = np.float64) -> None:
         self.p = p
+        self.dtype = dt = np.dtype(dtype)
         self.B = B = int(batch)
         N, nu = p.N, p.nu
         A, Bm = step_matrices(p.dt)
         UBT = p.U * Bm.T  # [3, 6]
         # Z[i] = [ξ_i | 1 | s2_i] with s2 = σ(2 a2) = (1 + t)/2 and u = U t = U (2 s2 − 1), so that
         # ξ_{i+1} = ξ_i A^T + u B^T = Z[i] M with M = [A^T; −Σ_j U B^T_j; 2 U B^T] (row vectors).
-        self.M = np.ascontiguousarray(np.vstack([A.T, -UBT.sum(axis=0, keepdims=True), 2.0 * UBT]))  # [10, 6]
-        self.UB = np.ascontiguousarray(p.U * Bm)  # [6, 3]: ∂ξ_{i+1}/∂t_i
+        self.M = np.vstack([A.T, -UBT.sum(axis=0, keepdims=True), 2.0 * UBT]).astype(dt)  # [10, 6]
+        self.UB = np.ascontiguousarray(p.U * Bm, dtype=dt)  # [6, 3]: ∂ξ_{i+1}/∂t_i
         self.inv_scale = 1.0 / p.in_scale
         W = state_weights(p)
-        self.W = W  # [N, 6]: W[i] weighs ξ_{i+1}
-        self.Z = np.zeros((N + 1, B, NX + 1 + NU))
+        self.W = W.astype(dt)  # [N, 6]: W[i] weighs ξ_{i+1}
+        self.Z = np.zeros(dtype=dt, shape=(N + 1, B, NX + 1 + NU))
         self.Z[:, :, NX] = 1.0
         self.X = self.Z[:, :, :NX]  # ξ_0..ξ_N (view)
         self.S2 = self.Z[:N, :, NX + 1:]  # σ(2 a2) of stages 0..N-1 (view)
-        self.S1 = np.zeros((N, B, nu + 1))  # [σ(2 a1) | 1] of the hidden layers
+        self.S1 = np.zeros(dtype=dt, shape=(N, B, nu + 1))  # [σ(2 a1) | 1] of the hidden layers
         self.S1[:, :, nu] = 1.0
-        self.H = np.zeros((N, B, nu))  # hidden activations h = tanh(a1), a1 = K ξ/s + k (after backward)
-        self.T = np.zeros((N, B, NU))  # output tanh t; u = U t (after cost() or backward)
-        self._W1 = np.zeros((N, NX + 1, nu))  # 2 [(K/s)^T; k]
-        self._W2 = np.zeros((N, nu + 1, NU))  # 2 [2 C^T; b − C 1]
+        self.H = np.zeros(dtype=dt, shape=(N, B, nu))  # h = tanh(a1), a1 = K ξ/s + k (after backward)
+        self.T = np.zeros(dtype=dt, shape=(N, B, NU))  # output tanh t; u = U t (after cost() or backward)
+        self._W1 = np.zeros(dtype=dt, shape=(N, NX + 1, nu))  # ±2 [(K/s)^T; k]
+        self._W2 = np.zeros(dtype=dt, shape=(N, nu + 1, NU))  # 2 [2 C^T; b − C 1]
+        self._C = np.zeros(dtype=dt, shape=(N, NU, nu))  # C in the chain's dtype
         # L[i] = [λ_{i+1} | ∂J/∂a1_i | ξ_i] and Mb[i] = [A; K_i/s; 2 W_{i-1}] give λ_i = L[i] Mb[i] in one product.
-        self.L = np.zeros((N, B, NX + nu + NX))
+        self.L = np.zeros(dtype=dt, shape=(N, B, NX + nu + NX))
         self.DA1 = self.L[:, :, NX:NX + nu]  # ∂J/∂a1 (view)
-        self.Mb = np.zeros((N, NX + nu + NX, NX))
+        self.Mb = np.zeros(dtype=dt, shape=(N, NX + nu + NX, NX))
         self.Mb[:, :NX, :] = A
         for i in range(1, N):
             self.Mb[i, NX + nu:, :] = np.diag(2.0 * W[i - 1])
-        self.DA2 = np.zeros((N, B, NU))  # ∂J/∂a2
-        self.lam0 = np.zeros((B, NX))  # λ_0 = ∂J/∂ξ_0 (per sample) after loss_grad
-        self._tmp3 = np.zeros((B, NU))
-        self._tmp_nu = np.zeros((B, nu))
-        self._gT = np.zeros((N, B, NU))
-        self._dT = np.zeros((N, B, NU))
-        self._dH = np.zeros((N, B, nu))
+        self.DA2 = np.zeros(dtype=dt, shape=(N, B, NU))  # ∂J/∂a2
+        self.lam0 = np.zeros(dtype=dt, shape=(B, NX))  # λ_0 = ∂J/∂ξ_0 (per sample) after loss_grad
+        self._tmp3 = np.zeros(dtype=dt, shape=(B, NU))
+        self._tmp_nu = np.zeros(dtype=dt, shape=(B, nu))
+        self._gT = np.zeros(dtype=dt, shape=(N, B, NU))
+        self._dT = np.zeros(dtype=dt, shape=(N, B, NU))
+        self._dH = np.zeros(dtype=dt, shape=(N, B, nu))
 
     def forward(self, theta: np.ndarray, xi0: np.ndarray) -> None:
         """Unroll the chain from xi0 [B, 6]; fills X (ξ_0..ξ_N) and the activations."""
@@ -136,22 +139,31 @@ class Chain:
         nu = p.nu
         K, k, C, b = unpack(theta, p.N, nu)
         W1, W2 = self._W1, self._W2
-        np.multiply(K.transpose(0, 2, 1), 2.0 * self.inv_scale[:, None], out=W1[:, :NX, :])
-        np.multiply(k, 2.0, out=W1[:, NX, :])
+        single = self.dtype == np.float32
+        g = -2.0 if single else 2.0  # W1 gives −2 a1 for the exp form, +2 a1 for expit
+        np.multiply(K.transpose(0, 2, 1), g * self.inv_scale[:, None], out=W1[:, :NX, :])
+        np.multiply(k, g, out=W1[:, NX, :])
         np.multiply(C.transpose(0, 2, 1), 4.0, out=W2[:, :nu, :])
-        np.sum(C, axis=2, out=W2[:, nu, :])
+        np.copyto(self._C, C, casting="same_kind")
+        np.sum(self._C, axis=2, out=W2[:, nu, :])
         np.subtract(b, W2[:, nu, :], out=W2[:, nu, :])
         W2[:, nu, :] *= 2.0
         Z, S1, M = self.Z, self.S1, self.M
         Z[0, :, :NX] = xi0
-        for i in range(p.N):
-            s1 = S1[i, :, :nu]
-            np.matmul(Z[i, :, :NX + 1], W1[i], out=s1)
-            _expit(s1, out=s1)
-            s2 = Z[i, :, NX + 1:]
-            np.matmul(S1[i], W2[i], out=s2)
-            _expit(s2, out=s2)
-            np.matmul(Z[i], M, out=Z[i + 1, :, :NX])
+        with np.errstate(over="ignore"):  # exp(−2 a1) = inf gives σ = 0 exactly
+            for i in range(p.N):
+                s1 = S1[i, :, :nu]
+                np.matmul(Z[i, :, :NX + 1], W1[i], out=s1)
+                if single:  # σ(2 a1) = 1 / (1 + exp(−2 a1)): float32 exp is vectorised, expit is not
+                    np.exp(s1, out=s1)
+                    s1 += 1.0
+                    np.reciprocal(s1, out=s1)
+                else:
+                    _expit(s1, out=s1)
+                s2 = Z[i, :, NX + 1:]
+                np.matmul(S1[i], W2[i], out=s2)
+                _expit(s2, out=s2)
+                np.matmul(Z[i], M, out=Z[i + 1, :, :NX])
 
     def cost(self) -> np.ndarray:
         """Per-sample cost J [B] of the last forward pass."""
@@ -167,7 +179,8 @@ class Chain:
         p = self.p
         N, nu = p.N, p.nu
         self.forward(theta, xi0)
-        K, _, C, _ = unpack(theta, N, nu)
+        K = unpack(theta, N, nu)[0]
+        C = self._C
         X, H, T, L, Mb = self.X, self.H, self.T, self.L, self.Mb
         gT, dT, dH = self._gT, self._dT, self._dH
         # Stage-local derivatives for all stages at once.
@@ -241,6 +254,8 @@ class TrainConfig:
         momentum: η of eq. (5) (sgd only).
         adam_beta1, adam_beta2, adam_eps: Adam's moment decays and denominator guard.
         seed: seed of the initialisation and of the sample streams.
+        precision: ``float64`` or ``float32``: arithmetic of the unrolled chain (parameters, optimiser state and
+            gradient accumulation are float64 either way; float32 is ~1.3× faster here).
         workers: training processes (parameter averaging between them).
         sync_every: worker steps between parameter averagings.
         checkpoint_every_s: wall-clock interval of periodic checkpoint saves (s).
@@ -256,11 +271,14 @@ class TrainConfig:
     adam_beta2: float = 0.999
     adam_eps: float = 1e-8
     seed: int = 0
+    precision: str = "float64"
     workers: int = 2
     sync_every: int = 20
     checkpoint_every_s: float = 60.0
 
     def __post_init__(self) -> None:
+        if self.precision not in ("float64", "float32"):
+            raise ValueError(f"precision must be 'float64' or 'float32', not {self.precision!r}")
         if self.optimizer not in ("adam", "sgd"):
             raise ValueError(f"optimizer must be 'adam' or 'sgd', not {self.optimizer!r}")
         for name in ("samples", "batch", "workers", "sync_every"):
@@ -415,7 +433,7 @@ def _run_blocks(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, start
     """The training loop of one worker from ``start_step``; ``sync(step, cost)`` averages and returns stop."""
     P = n_params(p.N, p.nu)
     opt = Optimizer(cfg, P, state)
-    chain = Chain(p, cfg.batch)
+    chain = Chain(p, cfg.batch, np.dtype(cfg.precision))
     grad = np.zeros(P)
     steps, every = cfg.steps, cfg.sync_every
     run_cost = float("nan")

@@ -145,6 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--lr", type=float, help=f"initial step size (default {d.lr:g})")
     ap.add_argument("--lr-final", type=float, help=f"final step size, exponential decay (default {d.lr_final:g})")
     ap.add_argument("--momentum", type=float, help=f"eta of eq. (5) for sgd (default {d.momentum:g})")
+    ap.add_argument("--precision", choices=("float64", "float32"), help=f"chain arithmetic (default {d.precision})")
     ap.add_argument("--workers", type=int, help=f"training processes (default {d.workers})")
     ap.add_argument("--sync-every", type=int, help=f"steps between parameter averagings (default {d.sync_every})")
     ap.add_argument("--checkpoint", type=Path, help="checkpoint file: resumed if it exists, saved periodically")
@@ -171,7 +172,7 @@ def configure(args: argparse.Namespace) -> tuple[Preset, erim.TrainConfig]:
     preset_changes.update(parse_set(args.set))
     cli = {"samples": args.samples, "seed": args.seed, "batch": args.batch, "optimizer": args.optimizer,
            "lr": args.lr, "lr_final": args.lr_final, "momentum": args.momentum, "workers": args.workers,
-           "sync_every": args.sync_every, "checkpoint_every_s": args.checkpoint_every}
+           "precision": args.precision, "sync_every": args.sync_every, "checkpoint_every_s": args.checkpoint_every}
     for key, value in cli.items():
         if value is not None:
             train[key] = coerce_train_field(key, value)
