@@ -103,7 +103,7 @@ def limit_command(q: Sequence[float], qdot_cmd: Sequence[float], dt: float, q_mi
         q: measured joint angles [4] (rad).
         qdot_cmd: commanded joint velocities [4] (rad/s).
         dt: how long the command is held (s): the loop period, or the position look-ahead if that is longer.
-        q_min, q_max: joint limits [4] (rad).
+        q_min, q_max: joint limits [4] (rad), finite, q_min < q_max.
         qd_max: joint-speed saturation (rad/s), > 0.
         margin: deceleration margin inside each limit (rad), ≥ 0.
         out: result object to fill (avoids allocation); a new one when ``None``.
@@ -112,47 +112,56 @@ def limit_command(q: Sequence[float], qdot_cmd: Sequence[float], dt: float, q_mi
         ``out``: every |qdot_i| ≤ qd_max, q_i + qdot_i·dt within [q_min,i, q_max,i] for joints inside their
         range (to rounding), and for joints outside their range qdot_i only points back inward.
     """
-    if out is None:
-        out = SafetyResult()
-    ql = q.tolist() if isinstance(q, np.ndarray) else list(q)
-    cl = qdot_cmd.tolist() if isinstance(qdot_cmd, np.ndarray) else list(qdot_cmd)
-    lol = q_min.tolist() if isinstance(q_min, np.ndarray) else list(q_min)
-    hil = q_max.tolist() if isinstance(q_max, np.ndarray) else list(q_max)
-    if len(ql) != 4 or len(cl) != 4:
-        return _fault(out, FAULT_Q if len(ql) != 4 else FAULT_COMMAND)
-    for v in ql:
-        if not math.isfinite(v):
-            return _fault(out, FAULT_Q)
-    for v in cl:
-        if not math.isfinite(v):
-            return _fault(out, FAULT_COMMAND)
+    ramp = qd_max / margin if margin > 0.0 else math.inf  # outward speed allowed per rad of distance (1/s)
+    return _limit(_floats(q), _floats(qdot_cmd), dt, _floats(q_min), _floats(q_max), qd_max, ramp,
+                  out if out is not None else SafetyResult())
+
+
+def _floats(a: Sequence[float]) -> list[float]:
+    return a.tolist() if isinstance(a, np.ndarray) else list(a)
+
+
+def _limit(ql: list[float], cl: list[float], dt: float, lol: list[float], hil: list[float], qd_max: float,
+           ramp: float, out: SafetyResult) -> SafetyResult:
+    """limit_command on float lists, with ramp = qd_max/margin precomputed."""
+    if len(ql) != 4:
+        return _fault(out, FAULT_Q)
+    if len(cl) != 4:
+        return _fault(out, FAULT_COMMAND)
+    if not all(map(math.isfinite, ql)):
+        return _fault(out, FAULT_Q)
+    if not all(map(math.isfinite, cl)):
+        return _fault(out, FAULT_COMMAND)
     if not 0.0 < dt < math.inf:
         return _fault(out, FAULT_DT)
-    ramp = qd_max / margin if margin > 0.0 else math.inf  # outward speed allowed per rad of distance (1/s)
     step = _STEP_SHRINK / dt
     limited = 0
     peak = 0.0
-    res = out.qdot
     for i in range(4):
         c = cl[i]
         if c > 0.0:
-            allowed = _allowed_speed(hil[i] - ql[i], ramp, step)
+            d = hil[i] - ql[i]  # distance to the upper limit (rad), ≤ 0 at or beyond it
+            allowed = 0.0 if not d > 0.0 else min(ramp * d, step * d)
             if c > allowed:
-                c = allowed
+                cl[i] = c = allowed
                 limited |= 1 << i
         elif c < 0.0:
-            allowed = _allowed_speed(ql[i] - lol[i], ramp, step)
+            d = ql[i] - lol[i]
+            allowed = 0.0 if not d > 0.0 else min(ramp * d, step * d)
             if -c > allowed:
-                c = -allowed
+                cl[i] = c = -allowed
                 limited |= 1 << i
-        res[i] = c
-        a = abs(c)
-        if a > peak:
-            peak = a
-    scale = qd_max / peak if peak > qd_max else 1.0
-    if scale < 1.0:
-        res *= scale
-    out.saturated = scale < 1.0 or limited != 0
+            c = -c
+        if c > peak:
+            peak = c
+    if peak > qd_max:
+        scale = qd_max / peak
+        cl = [c * scale for c in cl]
+        out.saturated = True
+    else:
+        scale = 1.0
+        out.saturated = limited != 0
+    out.qdot[:] = cl
     out.scale = scale
     out.limited = limited
     out.fault = None
@@ -187,6 +196,9 @@ class SafetyLayer:
         self.qd_max = math.radians(min(cfg.qd_max_deg_s, cfg.qd_limit_deg_s))
         self.margin = math.radians(cfg.limit_margin_deg)
         self.result = SafetyResult()
+        self._ramp = self.qd_max / self.margin if self.margin > 0.0 else math.inf
+        self._lo = [0.0] * 4
+        self._hi = [0.0] * 4
         self.n_calls = 0
         self.n_saturated = 0
         self.n_limited = 0
@@ -195,7 +207,7 @@ class SafetyLayer:
 
     def apply(self, q: np.ndarray, qdot_cmd: np.ndarray, dt: float) -> SafetyResult:
         """The safe command for this tick (the returned result is reused by the next call)."""
-        r = limit_command(q, qdot_cmd, dt, self.q_min, self.q_max, self.qd_max, self.margin, self.result)
+        r = _limit(q.tolist(), qdot_cmd.tolist(), dt, self.q_min, self.q_max, self.qd_max, self._ramp, self.result)
         self.n_calls += 1
         if r.fault is not None:
             self.n_faults += 1
@@ -207,8 +219,23 @@ class SafetyLayer:
         return r
 
     def bounds(self, q: np.ndarray, dt: float) -> tuple[list[float], list[float]]:
-        """The allowed velocity intervals (lo [4], hi [4], rad/s) at q for a command held dt seconds."""
-        return velocity_bounds(q.tolist(), dt, self.q_min, self.q_max, self.qd_max, self.margin)
+        """:func:`velocity_bounds` at q for a command held dt seconds: (lo [4], hi [4]) rad/s.
+
+        The two lists are this object's, overwritten by the next call.
+        """
+        lo, hi = self._lo, self._hi
+        if not 0.0 < dt < math.inf:
+            lo[:] = hi[:] = (0.0, 0.0, 0.0, 0.0)
+            return lo, hi
+        ramp = self._ramp
+        step = _STEP_SHRINK / dt
+        qmin, qmax = self.q_min, self.q_max
+        for i, qi in enumerate(q.tolist()):
+            d = qi - qmin[i]
+            lo[i] = 0.0 if not d > 0.0 else -min(ramp * d, step * d)
+            d = qmax[i] - qi
+            hi[i] = 0.0 if not d > 0.0 else min(ramp * d, step * d)
+        return lo, hi
 
     def clear_fault(self) -> None:
         """Forget the sticky ``last_fault`` (counters are kept)."""
