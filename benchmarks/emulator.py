@@ -8,8 +8,9 @@ Scenarios (each repeated, the median reported): the boards enabled and holding w
 driver's broadcast mask (POSITION, PID_VAL, STATUS, VELOCITY), with James's 2009 mask 0x7F, and moving under
 100 Hz position streaming (the daemon's G1 mode). The emulator runs on a python-can ``virtual`` bus with a PC
 bus object on the same channel that is drained every 10 ms, as the daemon does. The real-time factor is
-simulated seconds per wall second. A pure-Python calibration loop is printed too: this machine's speed (and its
-load from other processes) scales every number.
+simulated seconds per wall second (and, less sensitive to other processes on a shared machine, per second of
+this process's CPU time). A pure-Python calibration loop is printed too: this machine's speed (and its load from
+other processes) scales every number.
 """
 
 from __future__ import annotations
@@ -72,14 +73,15 @@ def _drain(bus: can.BusABC) -> int:
     return n
 
 
-def run_scenario(gen: str, mask: int, moving: bool, seconds: float, elastic: bool) -> tuple[float, float]:
-    """Real-time factor and frames per simulated second of one run."""
+def run_scenario(gen: str, mask: int, moving: bool, seconds: float, elastic: bool) -> tuple[float, float, float]:
+    """Real-time factor on the wall clock, on this process's CPU time, and frames per simulated second."""
     emu, pc, ebus = _setup(gen, mask, elastic)
     try:
         j = ROBOT.joints[3]
         base = j.ticks(ROBOT.start_q_deg[3])
         amp = 10.0 * j.encoder  # ±10° elbow sine, 0.5 Hz, streamed as POSITION_MOVE every 10 ms
         frames = 0
+        c0 = time.process_time()
         t0 = time.perf_counter()
         for k in range(round(seconds * 100)):
             if moving:
@@ -88,7 +90,8 @@ def run_scenario(gen: str, mask: int, moving: bool, seconds: float, elastic: boo
             emu.advance(0.01)
             frames += _drain(pc)
         wall = time.perf_counter() - t0
-        return seconds / wall, frames / seconds
+        cpu = time.process_time() - c0
+        return seconds / wall, seconds / cpu, frames / seconds
     finally:
         pc.shutdown()
         ebus.shutdown()
@@ -158,12 +161,16 @@ def main() -> None:
           f"{'elastic' if args.elastic else 'rigid'} arm, {args.seconds:g} s simulated x {args.repeat} runs")
     print(f"machine calibration: {calibration_ns():.1f} ns per pure-Python loop iteration")
     print()
-    print(f"{'scenario':<48} {'RTF median':>10} {'RTF min':>8} {'RTF max':>8} {'frames/s':>9}")
+    print(f"{'scenario':<48} {'RTF median':>10} {'RTF min':>8} {'RTF max':>8} {'RTF CPU':>8} {'frames/s':>9}")
     for label, mask, moving in scenarios:
         runs = [run_scenario(args.firmware, mask, moving, args.seconds, args.elastic) for _ in range(args.repeat)]
-        rtf = [r for r, _ in runs]
-        fps = statistics.median(f for _, f in runs)
-        print(f"{label:<48} {statistics.median(rtf):>9.1f}x {min(rtf):>7.1f}x {max(rtf):>7.1f}x {fps:>9.0f}")
+        rtf = [r for r, _, _ in runs]
+        cpu = statistics.median(c for _, c, _ in runs)
+        fps = statistics.median(f for _, _, f in runs)
+        print(f"{label:<48} {statistics.median(rtf):>9.1f}x {min(rtf):>7.1f}x {max(rtf):>7.1f}x {cpu:>7.1f}x "
+              f"{fps:>9.0f}")
+    print("(RTF: simulated s per wall s; RTF CPU: per second of this process's CPU time, less sensitive to the "
+          "load of other processes)")
     print()
     print(f"{'piece of one cycle':<48} {'us/call':>10}")
     costs = [part_costs(args.firmware, args.elastic) for _ in range(args.repeat)]
