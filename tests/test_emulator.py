@@ -394,3 +394,31 @@ def test_standalone_emulator_serves_another_process(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stdout + out.stderr
     assert "reply 1f0a00" in out.stdout
     assert "emulator_rc=0" in out.stdout and "stopped after" in out.stdout
+
+
+@pytest.mark.parametrize("firmware", ["g1", "g2"])
+def test_jamesd_codec_decodes_everything_the_boards_send(firmware: str) -> None:
+    """Every broadcast and reply of the emulated boards is well-formed for the daemon's own codec."""
+    from jamesd.can.protocol import Codec, Rejected
+
+    p = Pc(firmware=firmware)
+    try:
+        p.send_raw(0x70F, b"\xff")  # discovery first: on G2 it also clears the broadcast mask
+        p.run(0.001)
+        p.configure(mask=0xFF if firmware == "g2" else 0x5F)  # every periodic type the generation has
+        j = ROBOT.joints[3]
+        p.send(12, "POSITION_MOVE", 1, struct.pack("<ih", round(j.ticks(ROBOT.start_q_deg[3] - 5)), 2000))
+        gen = TABLES[firmware]
+        for name, spec in gen.commands.items():
+            if spec.reply is not None and spec.request.size == 0:
+                p.send(11, name, 1)
+        p.run(0.2)
+        codec = Codec(firmware, 0, boards=ROBOT.boards)
+        decoded = [codec.decode(can.Message(arbitration_id=i, data=d, is_extended_id=False)) for _, i, d in p.log]
+        rejected = [(hex(i), d.hex(), r) for (_, i, d), r in zip(p.log, decoded, strict=True)
+                    if isinstance(r, Rejected)]
+        assert rejected == []
+        kinds = {type(r).__name__ for r in decoded}
+        assert {"PositionBroadcast", "VelocityBroadcast", "Reply", "DiscoveryReply"} <= kinds
+    finally:
+        p.close()

@@ -39,7 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--channel", required=True, help="python-can channel (vcan0, a multicast group, ...)")
     ap.add_argument("--bitrate", type=int, default=None,
                     help="bit rate passed to the interface (default: the configuration's, 1 Mbit/s)")
-    ap.add_argument("--firmware", choices=GENERATIONS, default="g1", help="board firmware generation (default g1)")
+    ap.add_argument("--firmware", choices=GENERATIONS, default=None,
+                    help="board firmware generation (default: the configuration's robot.firmware, g1 for auto)")
     ap.add_argument("--faults", metavar="SPEC", default="",
                     help="faults to inject, e.g. 'drop=0.01,delay_ms=2,corrupt=0.001,silent=12@5,stuck=q3@2,"
                          "fault=11:0:overcurrent@3,fault=12:busoff@4' (see docs/emulator.md)")
@@ -69,6 +70,7 @@ def main(argv: Sequence[str] | None = None, stop: threading.Event | None = None)
         print(f"jamesd-emulator: --faults: {exc}", file=sys.stderr)
         return 2
     bitrate = args.bitrate if args.bitrate is not None else cfg.can.bitrate
+    firmware = args.firmware or (cfg.robot.firmware if cfg.robot.firmware in GENERATIONS else "g1")
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=bitrate)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
@@ -78,7 +80,7 @@ def main(argv: Sequence[str] | None = None, stop: threading.Event | None = None)
     from jamesd.emulator.emulator import Emulator
 
     try:
-        emu = Emulator(cfg, bus, firmware=args.firmware, faults=faults, elastic=args.elastic, view=args.view)
+        emu = Emulator(cfg, bus, firmware=firmware, faults=faults, elastic=args.elastic, view=args.view)
     except ValueError as exc:
         bus.shutdown()
         print(f"jamesd-emulator: {exc}", file=sys.stderr)
@@ -88,7 +90,7 @@ def main(argv: Sequence[str] | None = None, stop: threading.Event | None = None)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     boards = ", ".join(str(b) for b in emu.boards)
-    print(f"jamesd-emulator: {args.firmware.upper()} boards {boards} on {args.interface} {args.channel}"
+    print(f"jamesd-emulator: {firmware.upper()} boards {boards} on {args.interface} {args.channel}"
           f"{' (faults: ' + args.faults + ')' if faults.active else ''}", flush=True)
     reporter = _Reporter(emu, args.status_interval, stop)
     if args.status_interval > 0:
