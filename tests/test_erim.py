@@ -203,7 +203,7 @@ def test_jamesd_train_end_to_end(tmp_path: Path) -> None:
     assert json.loads(out.with_suffix(".json").read_text())["samples"] == 4000
 
 
-def test_jamesd_train_ctrl_c_saves_a_checkpoint_and_the_same_command_resumes(tmp_path: Path) -> None:
+def test_jamesd_train_ctrl_c_checkpoint_snapshot_and_resume(tmp_path: Path) -> None:
     ckpt = tmp_path / "ck.npz"
     out = tmp_path / "w.npz"
     cmd = [sys.executable, "-m", "jamesd.planner.train_cli", "--preset", "paper", "--set", "N=3", "--set", "nu=3",
@@ -220,7 +220,11 @@ def test_jamesd_train_ctrl_c_saves_a_checkpoint_and_the_same_command_resumes(tmp
     with np.load(ckpt) as z:
         done = int(z["step"])
     assert 0 < done < 10_000
+    snap = subprocess.run([*cmd, "--snapshot"], capture_output=True, text=True, timeout=120)
+    assert snap.returncode == 0, snap.stderr
+    partial = network.load(out)
+    assert partial.meta["completed"] is False and partial.meta["samples"] == done * 20
     resumed = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     net = network.load(out)
-    assert net.meta["samples"] == 200_000 and net.meta["certificate"] is None
+    assert net.meta["samples"] == 200_000 and net.meta["certificate"] is None and net.meta["completed"] is True

@@ -574,6 +574,17 @@ def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, pro
                        running_cost=cost, completed=k >= cfg.steps)
 
 
+def snapshot(p: Preset, cfg: TrainConfig, checkpoint: str | Path) -> TrainResult:
+    """The state of a run (in progress or interrupted) from its checkpoint, as a TrainResult for :func:`export`."""
+    ckpt = Path(checkpoint)
+    if not ckpt.exists():
+        raise ValueError(f"checkpoint {ckpt} does not exist")
+    P = n_params(p.N, p.nu)
+    state, step, seconds, cost = load_checkpoint(ckpt, _identity(p, cfg), 3 * P)
+    return TrainResult(theta=state[:P].copy(), samples=step * cfg.batch * cfg.workers, steps=step,
+                       seconds=seconds, running_cost=cost, completed=step >= cfg.steps)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Export
 

@@ -10,7 +10,8 @@ Any preset field can be overridden with ``--set FIELD=VALUE`` (vectors comma-sep
 wins over the file. A progress bar (samples/s, running cost, ETA) goes to stderr. With ``--checkpoint PATH`` the
 run saves its optimiser state periodically and on Ctrl-C, and resumes from PATH when it exists (same preset and
 options). The export writes ``OUT`` (.npz) and ``OUT`` with suffix ``.json`` (the same record, readable), with the
-certificate against the exact solver unless ``--no-certify``.
+certificate against the exact solver unless ``--no-certify``. ``--snapshot`` exports the current state of a
+checkpoint (same command line plus ``--snapshot``) while its run goes on or after it was interrupted.
 """
 
 from __future__ import annotations
@@ -151,6 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", type=Path, help="checkpoint file: resumed if it exists, saved periodically")
     ap.add_argument("--checkpoint-every", type=float, help=f"seconds between saves (default {d.checkpoint_every_s:g})")
     ap.add_argument("--out", type=Path, required=True, help="weights file to write (.npz)")
+    ap.add_argument("--snapshot", action="store_true",
+                    help="export the current state of --checkpoint (a run in progress or interrupted), no training")
     ap.add_argument("--no-certify", action="store_true", help="skip the certificate against the exact solver")
     ap.add_argument("--cert-fh", type=int, default=500, help="held-out states of the FH certificate (default 500)")
     ap.add_argument("--cert-rh", type=int, default=100, help="held-out states of the RH certificate (default 100)")
@@ -197,12 +200,17 @@ def main(argv: list[str] | None = None) -> int:
     log.write(f"jamesd-train: preset {preset.name} (N={preset.N}, nu={preset.nu}, dt={preset.dt:g} s, "
               f"U={preset.U:g} m/s^2), {cfg.samples:.3g} samples, batch {cfg.batch}, {cfg.optimizer}, "
               f"{cfg.workers} worker(s)\n")
+    if args.snapshot and args.checkpoint is None:
+        ap.error("--snapshot needs --checkpoint")
     try:
-        result = erim.train(preset, cfg, checkpoint=args.checkpoint, progress=None if args.quiet else log)
+        if args.snapshot:
+            result = erim.snapshot(preset, cfg, args.checkpoint)
+        else:
+            result = erim.train(preset, cfg, checkpoint=args.checkpoint, progress=None if args.quiet else log)
     except ValueError as e:  # a checkpoint from another configuration
         log.write(f"jamesd-train: error: {e}\n")
         return 2
-    if not result.completed:
+    if not result.completed and not args.snapshot:
         where = f"; resume with the same command (checkpoint {args.checkpoint})" if args.checkpoint else ""
         log.write(f"jamesd-train: interrupted after {result.samples:.3g} samples{where}\n")
         return 130
