@@ -422,3 +422,40 @@ def test_jamesd_codec_decodes_everything_the_boards_send(firmware: str) -> None:
         assert {"PositionBroadcast", "VelocityBroadcast", "Reply", "DiscoveryReply"} <= kinds
     finally:
         p.close()
+
+
+def test_mimic_couplings_become_joint_equalities() -> None:
+    import mujoco
+
+    from jamesd.emulator.arm import ensure_mimic_equalities, urdf_mimics
+    from jamesd.model import URDF_PATH
+
+    mimics = urdf_mimics(URDF_PATH)
+    assert sorted(m[:3] for m in mimics) == [("q0_half_a", "q0", -0.5), ("q0_half_b", "q0", 0.5)]
+    spec = mujoco.MjSpec.from_file(str(URDF_PATH))
+    assert ensure_mimic_equalities(spec, mimics) == 0  # MuJoCo 4.0.1 made them from <mimic> itself
+    for eq in list(spec.equalities):
+        spec.delete(eq)
+    assert ensure_mimic_equalities(spec, mimics) == 2  # and they are added when an importer does not
+    m = spec.compile()
+    m.opt.gravity[:] = 0.0  # only the equalities move the joints
+    d = mujoco.MjData(m)
+    d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "q0")]] = 0.8
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+    q0, ha, hb = (d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]]
+                  for n in ("q0", "q0_half_a", "q0_half_b"))
+    assert ha == pytest.approx(-0.5 * q0, abs=2e-3) and hb == pytest.approx(0.5 * q0, abs=2e-3)
+    # and in the emulator's arm the halves follow q0 while it moves under gravity
+    arm = ArmPhysics(ROBOT)
+    for i in range(4):
+        arm.set_drive(i, 0, False)
+    arm.model.dof_frictionloss[:] = 0.0
+    for _ in range(300):
+        arm.step()
+    qa = arm.data.qpos
+    q0 = qa[arm._qadr[0]]
+    assert abs(q0 - np.radians(ROBOT.start_q_deg[0])) > 0.05
+    ja, jb = (arm.model.jnt_qposadr[mujoco.mj_name2id(arm.model, mujoco.mjtObj.mjOBJ_JOINT, n)]
+              for n in ("q0_half_a", "q0_half_b"))
+    assert qa[ja] == pytest.approx(-0.5 * q0, abs=2e-3) and qa[jb] == pytest.approx(0.5 * q0, abs=2e-3)

@@ -26,6 +26,7 @@ side (the rotor), which is where a motor encoder measures.
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -111,6 +112,40 @@ class ArmOptions:
     constraint_timeconst_s: float = 0.004
 
 
+def urdf_mimics(path: str | Path) -> list[tuple[str, str, float, float]]:
+    """The URDF's ``<mimic>`` couplings: (mimic joint, primary joint, multiplier, offset rad)."""
+    out = []
+    for joint in ET.parse(path).getroot().iter("joint"):
+        mimic = joint.find("mimic")
+        if mimic is not None:
+            out.append((joint.get("name", ""), mimic.get("joint", ""), float(mimic.get("multiplier", "1")),
+                        float(mimic.get("offset", "0"))))
+    return out
+
+
+def ensure_mimic_equalities(spec: mujoco.MjSpec, mimics: list[tuple[str, str, float, float]]) -> int:
+    """Make every URDF mimic a joint equality ``q_mimic = offset + multiplier·q_primary``; returns how many were added.
+
+    MuJoCo 4.0.1's URDF importer already creates them; a coupling it left out (another MuJoCo version) is added
+    here, and one it created with other coefficients is an error.
+    """
+    present = {(e.name1, e.name2): e for e in spec.equalities if e.type == mujoco.mjtEq.mjEQ_JOINT}
+    added = 0
+    for mimic, primary, mult, offset in mimics:
+        eq = present.get((mimic, primary))
+        if eq is None:
+            eq = spec.add_equality()
+            eq.type = mujoco.mjtEq.mjEQ_JOINT
+            eq.name1 = mimic
+            eq.name2 = primary
+            eq.data[:5] = [offset, mult, 0.0, 0.0, 0.0]
+            added += 1
+        elif not (math.isclose(eq.data[0], offset, abs_tol=1e-12) and math.isclose(eq.data[1], mult)):
+            raise ValueError(f"URDF mimic {mimic} = {offset} + {mult}·{primary}, but MuJoCo made it "
+                             f"{eq.data[0]} + {eq.data[1]}·{primary}")
+    return added
+
+
 class ArmPhysics:
     """MuJoCo model + data of the arm, stepped 1 ms at a time by the emulator.
 
@@ -135,7 +170,9 @@ class ArmPhysics:
         start = tuple(start_q_deg) if start_q_deg is not None else tuple(robot.start_q_deg)
         if len(start) != nj:
             raise ValueError(f"start posture needs {nj} angles, got {len(start)}")
-        spec = mujoco.MjSpec.from_file(str(urdf_path or URDF_PATH))
+        path = Path(urdf_path or URDF_PATH)
+        spec = mujoco.MjSpec.from_file(str(path))
+        ensure_mimic_equalities(spec, urdf_mimics(path))
         self._configure(spec)
         self.model = spec.compile()
         m = self.model
