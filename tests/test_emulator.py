@@ -459,3 +459,41 @@ def test_mimic_couplings_become_joint_equalities() -> None:
     ja, jb = (arm.model.jnt_qposadr[mujoco.mj_name2id(arm.model, mujoco.mjtObj.mjOBJ_JOINT, n)]
               for n in ("q0_half_a", "q0_half_b"))
     assert qa[ja] == pytest.approx(-0.5 * q0, abs=2e-3) and qa[jb] == pytest.approx(0.5 * q0, abs=2e-3)
+
+
+def test_foreign_and_malformed_frames_are_ignored_and_counted() -> None:
+    p = Pc()
+    try:
+        p.bus.send(can.Message(arbitration_id=0x00B, data=bytes([31]), is_extended_id=True))  # extended id
+        p.bus.send(can.Message(arbitration_id=0x00B, is_remote_frame=True, dlc=1, is_extended_id=False))
+        p.send_raw(0x00D, bytes([31]))  # board 13 does not exist
+        p.send_raw(0x1B1, bytes(8))  # another board's POSITION broadcast
+        p.send_raw(0x00B, b"")  # empty frame to board 11
+        p.run(0.003)
+        assert p.log == []
+        assert p.emu.stats.rx == 5 and p.emu.stats.rx_ignored == 4
+    finally:
+        p.close()
+
+
+class _FailingBus(can.BusABC):
+    """A bus whose receive always fails, as a broken interface would."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="failing")
+        self.sent: list[can.Message] = []
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        raise can.CanOperationError("interface gone")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("interface gone")
+
+
+def test_a_failing_bus_is_counted_not_fatal() -> None:
+    bus = _FailingBus()
+    emu = Emulator(ROBOT, bus)
+    emu.board(11).mask = 0x01
+    assert emu.advance(0.02) == 20
+    emu.run(threading.Event(), duration_s=0.02)
+    assert emu.stats.rx_errors >= 2 and emu.stats.tx_errors >= 4 and emu.stats.tx == 0

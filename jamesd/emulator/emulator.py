@@ -48,7 +48,8 @@ class EmulatorStats:
     Attributes:
         cycles: 1 ms cycles run.
         rx: frames read from the bus.
-        rx_ignored: frames no board accepts, remote/error/extended frames.
+        rx_ignored: frames no board accepts, remote/error/extended/CAN FD frames.
+        rx_errors: receive calls the bus failed (python-can CanError/OSError); the emulator keeps running.
         tx: frames sent on the bus.
         tx_errors: sends the bus refused (python-can CanError).
         dropped: frames lost by the drop fault (both directions).
@@ -61,6 +62,7 @@ class EmulatorStats:
     cycles: int = 0
     rx: int = 0
     rx_ignored: int = 0
+    rx_errors: int = 0
     tx: int = 0
     tx_errors: int = 0
     dropped: int = 0
@@ -282,14 +284,23 @@ class Emulator:
         """Move every frame waiting on the bus into the accepting boards' receive queues (non-blocking)."""
         recv = self.bus.recv
         while True:
-            msg = recv(0.0)
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError) as exc:
+                self._rx_failed(exc)
+                return
             if msg is None:
                 return
             self._accept(msg)
 
+    def _rx_failed(self, exc: Exception) -> None:
+        self.stats.rx_errors += 1
+        if self.stats.rx_errors == 1:
+            log.warning("emulator: receiving from the bus failed (%s); further failures are only counted", exc)
+
     def _accept(self, msg: can.Message) -> None:
         self.stats.rx += 1
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd or len(msg.data) > 8:
             self.stats.rx_ignored += 1
             return
         drop = self.faults.drop
@@ -312,7 +323,12 @@ class Emulator:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return
-            msg = self.bus.recv(remaining)
+            try:
+                msg = self.bus.recv(remaining)
+            except (can.CanError, OSError) as exc:
+                self._rx_failed(exc)
+                time.sleep(max(0.0, deadline - time.monotonic()))  # no retry storm: wait out this cycle
+                return
             if msg is not None:
                 self._accept(msg)
 
