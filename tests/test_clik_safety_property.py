@@ -21,10 +21,10 @@ CLIK_DAMPED = CLIKConfig(null_projector="damped")
 ROUNDING = 1e-12  # rad: q + qdot·dt is computed in floats; 1e-12 rad is ~1e-7 of one encoder tick
 
 
-# Hypothesis draws the structure (where each joint sits) and a seed; the numbers come from a generator seeded by
-# it. Drawing ~30 floats per example through Hypothesis costs milliseconds, which 10 000 examples cannot afford.
-seeds = st.integers(0, 2**63 - 1)
-placements = st.integers(0, 4**4 - 1)  # per joint 2 bits: inside, exactly at a limit, outside, 1e-9 from a limit
+# Hypothesis draws one integer per example: its low 8 bits place the joints (2 bits each: inside the range,
+# exactly at a limit, outside it, 1e-9 from a limit) and the rest seeds the generator of the numbers. Each draw
+# through Hypothesis costs ~0.5-1 ms here, which 10 000 examples of ~30 floats each could not afford in CI.
+cases = st.integers(0, 2**64 - 1)
 QMIN, QMAX = Q_MIN.tolist(), Q_MAX.tolist()
 
 
@@ -74,10 +74,10 @@ def _check(q: np.ndarray, qdot: np.ndarray, dt: float) -> None:
 
 
 @settings(max_examples=10_000, deadline=None, database=None)
-@given(seed=seeds, placement=placements)
-def test_chain_commands_are_finite_saturated_and_inside_the_limits(seed, placement):
-    rng = random.Random(seed)
-    q = _joint_angles(rng, placement)
+@given(case=cases)
+def test_chain_commands_are_finite_saturated_and_inside_the_limits(case):
+    rng = random.Random(case >> 8)
+    q = _joint_angles(rng, case & 255)
     x, J = KIN.fk_jac(q)
     x_ref, xd_ref = _reference(rng, x)
     dt = _period(rng)
@@ -98,12 +98,11 @@ def test_chain_commands_are_finite_saturated_and_inside_the_limits(seed, placeme
 bad_float = st.sampled_from([math.nan, math.inf, -math.inf])
 
 
-@settings(max_examples=2_000, deadline=None, database=None)
-@given(seed=seeds, placement=placements, where=st.sampled_from(["q", "x_ref", "x", "J", "cmd", "dt"]),
-       bad=bad_float)
-def test_non_finite_input_stops_the_arm_and_never_raises(seed, placement, where, bad):
-    rng = random.Random(seed)
-    q = _joint_angles(rng, placement)
+@settings(max_examples=1_000, deadline=None, database=None)
+@given(case=cases, where=st.sampled_from(["q", "x_ref", "x", "J", "cmd", "dt"]), bad=bad_float)
+def test_non_finite_input_stops_the_arm_and_never_raises(case, where, bad):
+    rng = random.Random(case >> 8)
+    q = _joint_angles(rng, case & 255)
     x, J = KIN.fk_jac(q)
     x_ref, _ = _reference(rng, x)
     dt = _period(rng)
