@@ -56,6 +56,15 @@ EXIT_FAULT = 3
 AXIS_FAULT_BITS = ((0x01, "undervoltage"), (0x02, "overload"), (0x04, "external"), (0x08, "overcurrent"),
                    (0x10, "hall"), (0x20, "absolute-encoder"), (0x40, "encoder-drift"))
 CAN_BUS_OFF = 0x02
+
+REF_BAND_DEG = 1.0
+"""The joint reference sent to the boards stays within this distance (deg) of the measured angle.
+
+Position streaming sends POSITION_MOVE to ``q_ref + qdot·T_look``. Built on the measured q, the target would
+advance as fast as the arm already moves, and the firmware's re-planned minimum-jerk trajectories then ran the
+joints ≈1.5× faster than commanded (measured on the emulator); built on ``q_ref``, integrated from the safe
+command, it advances at exactly the commanded speed. The band bounds how far ``q_ref`` may lead or lag a joint
+that cannot follow (gravity, a hard stop)."""
 BOARD_OVER_TEMPERATURE = 0x02
 
 
@@ -197,6 +206,7 @@ class Daemon:
         self._hw_desc = (f"virtual bus {can_cfg.channel} (emulated {self.opts.emulator_firmware.upper()} boards)"
                          if self.opts.virtual else f"CAN {can_cfg.interface}:{can_cfg.channel}")
         self.driver = BoardDriver(self.bus, cfg.robot, can_cfg)
+        self.driver.set_speed_limit(self.safety.qd_max)  # the wire never asks for more than the saturation
         try:
             with self._emulator_running():
                 info = self.driver.fingerprint()
@@ -250,6 +260,8 @@ class Daemon:
         except BoardError as exc:
             raise StartupError(str(exc)) from None
         self._q_hold = np.array(fb.q, dtype=float)
+        self._q_ref = self._q_hold.copy()
+        self._ref_band = math.radians(REF_BAND_DEG)
         if not np.all(np.isfinite(self._q_hold)):
             raise StartupError(f"non-finite joint angles after enabling the boards: {fb.q}")
         x, _ = self.kin.fk_jac(self._q_hold)
@@ -434,11 +446,17 @@ class Daemon:
             self._saturated = False
             self._qd_cmd[:] = 0.0
         clock.mark(2)
-        # -- write
+        # -- write: the boards get the joint reference q_ref (not the measured q) as the base of their command
+        qr = self._q_ref
         if follow:
-            self.driver.command(self._qd_cmd, q, now)
+            self.driver.command(self._qd_cmd, qr, now)
+            # q_ref advances by exactly the safe command, stays within a band of the measured q and the limits
+            qr += self._qd_cmd * dt
+            np.clip(qr, q - self._ref_band, q + self._ref_band, out=qr)
+            np.clip(qr, self.q_min, self.q_max, out=qr)
         else:
-            self.driver.command(self._qd_cmd, self._q_hold, now)
+            qr[:] = self._q_hold
+            self.driver.command(self._qd_cmd, qr, now)
         clock.mark(3)
         self._fill_state(msg, fb, x, x_ref, xd_ref)
 

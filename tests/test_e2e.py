@@ -228,6 +228,21 @@ def test_can_log_measured_positions_within_limits(session: Session) -> None:
             assert q.min() >= j.q_min - 1.0 and q.max() <= j.q_max + 1.0, (j.name, q.min(), q.max())
 
 
+def test_can_log_measured_joint_speeds(session: Session) -> None:
+    """The joints' own motion, from the boards' POSITION broadcasts over 100 ms windows: the ±25 °/s saturation
+    holds up to the tracking overshoot of the boards' PID (≈5–12 % measured, bounded here at 15 %). Over shorter
+    windows the emulated shoulder's stick-slip shows bursts (up to ≈50 °/s over 10 ms) no command asked for."""
+    assert session.record is not None
+    frames = read_can_log(session.record / "can.log")
+    for j in JOINTS:
+        idle = min(t for code, axis, _d, t in commands_to(frames, j.board) if code == CONTROLLER_IDLE)
+        pos = [p for p in position_broadcasts(frames, j.board) if p[0] < idle]  # under control (PWM on)
+        q = np.array([j.q_from_ticks(p[1 + j.channel]) for p in pos])
+        w = 20  # a board broadcasts its position every 5 ms of its own clock: 20 frames = 100 ms
+        speed = np.abs(q[w:] - q[:-w]) / (w * 0.005)
+        assert speed.max() <= 1.15 * QD_MAX, f"{j.name}: {speed.max():.1f} deg/s"
+
+
 def test_sigterm_idles_and_disables_the_boards(session: Session) -> None:
     assert session.record is not None
     frames = read_can_log(session.record / "can.log")
