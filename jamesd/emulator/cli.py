@@ -41,9 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="bit rate passed to the interface (default: the configuration's, 1 Mbit/s)")
     ap.add_argument("--firmware", choices=GENERATIONS, default=None,
                     help="board firmware generation (default: the configuration's robot.firmware, g1 for auto)")
-    ap.add_argument("--faults", metavar="SPEC", default="",
-                    help="faults to inject, e.g. 'drop=0.01,delay_ms=2,corrupt=0.001,silent=12@5,stuck=q3@2,"
-                         "fault=11:0:overcurrent@3,fault=12:busoff@4' (see docs/emulator.md)")
+    ap.add_argument("--faults", metavar="SPEC", action="append", default=[],
+                    help="faults to inject (repeatable), e.g. 'drop=0.01,delay_ms=2,corrupt=0.001,silent=12@5,"
+                         "stuck=q3@2,fault=11:0:overcurrent@3,fault=12:busoff@4' (see docs/emulator.md)")
     ap.add_argument("--config", metavar="FILE", help="jamesd TOML configuration (board map, encoders, start posture)")
     ap.add_argument("--elastic", action="store_true", help="model the tendons as series spring-dampers")
     ap.add_argument("--view", action="store_true", help="open MuJoCo's passive viewer (needs a display)")
@@ -64,8 +64,9 @@ def main(argv: Sequence[str] | None = None, stop: threading.Event | None = None)
     except config_mod.ConfigError as exc:
         print(f"jamesd-emulator: {exc}", file=sys.stderr)
         return 2
+    fault_text = ",".join(args.faults)
     try:
-        faults = FaultConfig.parse(args.faults, tuple(j.name for j in cfg.robot.joints))
+        faults = FaultConfig.parse(fault_text, tuple(j.name for j in cfg.robot.joints))
     except FaultSpecError as exc:
         print(f"jamesd-emulator: --faults: {exc}", file=sys.stderr)
         return 2
@@ -91,7 +92,7 @@ def main(argv: Sequence[str] | None = None, stop: threading.Event | None = None)
             signal.signal(sig, lambda *_: stop.set())
     boards = ", ".join(str(b) for b in emu.boards)
     print(f"jamesd-emulator: {firmware.upper()} boards {boards} on {args.interface} {args.channel}"
-          f"{' (faults: ' + args.faults + ')' if faults.active else ''}", flush=True)
+          f"{' (faults: ' + fault_text + ')' if faults.active else ''}", flush=True)
     reporter = _Reporter(emu, args.status_interval, stop)
     if args.status_interval > 0:
         reporter.start()
