@@ -9,7 +9,7 @@ import numpy as np
 
 from jamesd.clik import CLIK
 from jamesd.config import CLIKConfig, RobotConfig, SafetyConfig
-from jamesd.model.closed_form import hand_position_board
+from jamesd.kinematics import ArmKinematics
 from jamesd.safety import SafetyLayer
 
 ROBOT = RobotConfig()
@@ -18,38 +18,9 @@ Q_MAX = np.radians(ROBOT.q_max)
 Q_START = np.radians(ROBOT.start_q_deg)
 QD_MAX = np.radians(SafetyConfig().qd_max_deg_s)
 
-_SIGN = np.array([j.sign for j in ROBOT.joints], dtype=float)
-_OFFSET = np.array([j.offset for j in ROBOT.joints], dtype=float)
-_H = 1e-6  # central-difference step (rad)
-_STEPS = np.vstack([np.eye(4) * _H, -np.eye(4) * _H])
 
-
-class ClosedFormArm:
-    """Hand position (m) and 3×4 Jacobian (m/rad) from the closed form, model q (rad) via the board mapping."""
-
-    q_min = Q_MIN
-    q_max = Q_MAX
-
-    def fk(self, q: np.ndarray) -> np.ndarray:
-        """Hand position [3] (m) at model angles q [4] (rad); batched over leading axes."""
-        return hand_position_board(_SIGN * np.degrees(q) + _OFFSET)
-
-    def jacobian(self, q: np.ndarray) -> np.ndarray:
-        """3×4 hand Jacobian (m/rad), central differences (error ~1e-12)."""
-        p = self.fk(np.asarray(q, dtype=float) + _STEPS)
-        return ((p[:4] - p[4:]) / (2 * _H)).T
-
-    def fk_jac(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(hand position [3] m, Jacobian 3×4 m/rad)."""
-        return self.fk(q), self.jacobian(q)
-
-
-def arm():
-    """James's arm kinematics: jamesd.kinematics.ArmKinematics when present, else the closed form above."""
-    try:
-        from jamesd.kinematics import ArmKinematics
-    except ImportError:
-        return ClosedFormArm()
+def arm() -> ArmKinematics:
+    """James's arm kinematics, as the daemon builds it."""
     return ArmKinematics()
 
 
@@ -71,7 +42,7 @@ Reference = Callable[[float], tuple[np.ndarray, np.ndarray]]
 
 
 def closed_loop(reference: Reference, duration_s: float, *, dt: float = 0.01, q0: np.ndarray | None = None,
-                cfg: CLIKConfig | None = None, kin=None, use_bounds: bool = True) -> Trace:
+                cfg: CLIKConfig | None = None, kin: ArmKinematics | None = None, use_bounds: bool = True) -> Trace:
     """Integrate q with the safe command of the CLIK + safety chain (pure kinematics, explicit Euler at dt)."""
     kin = kin or arm()
     clik = CLIK(cfg or CLIKConfig(), Q_MIN, Q_MAX)

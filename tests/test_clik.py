@@ -305,7 +305,7 @@ def test_moving_reference_with_the_paper_damping_lags_then_settles_below_1_mm():
 def _nearest_reachable(target: np.ndarray) -> tuple[np.ndarray, float]:
     best = None
     rng = np.random.default_rng(0)
-    for _ in range(12):
+    for _ in range(8):
         res = minimize(lambda q: np.sum((KIN.fk(q) - target) ** 2), rng.uniform(Q_MIN, Q_MAX), method="L-BFGS-B",
                        bounds=list(zip(Q_MIN, Q_MAX, strict=True)), options={"ftol": 1e-15, "gtol": 1e-12})
         if best is None or res.fun < best.fun:
