@@ -9,6 +9,9 @@ q into a joint-velocity command (all SI: m, m/s, rad, rad/s, s):
 * qdot_a: gradient of Liégeois' joint-range distance w(q) = −(1/2n) Σ ((q_i − q̄_i)/(q_max,i − q_min,i))²,
   which pulls every joint toward the middle of its range without moving the hand.
 
+With the safety layer's per-joint velocity intervals (``bounds``), a joint whose solution would be clamped by its
+limit is held at its bound and the others are solved again for the rest of v (docs/clik.md).
+
 The arm has 4 joints and a 3-D task, so J is 3×4 and its null space is one-dimensional wherever J has full rank.
 By default the null-space term uses the exact projector onto ker J (the generalized cross product of J's rows, in
 closed form); ``null_projector = "damped"`` uses the paper's literal I − J_DLS J, which with k² > 0 is not a
@@ -184,13 +187,19 @@ def limit_avoidance_velocity(q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray
 class CLIK:
     """The CLIK controller of paper section IV with its PI state (one instance per arm; not thread-safe).
 
-    Per tick: ``qdot = clik.step(x_ref, xd_ref, x, J, q, dt, saturated)``, then pass ``qdot`` to the safety
-    layer and its ``saturated`` flag to the next ``step`` (anti-windup: the integral does not grow while the
-    command is being saturated or clamped). The returned array is this object's buffer, overwritten by the next
+    Per tick::
+
+        bounds = safety.bounds(q, dt_hold)
+        qdot = clik.step(x_ref, xd_ref, x, J, q, dt, saturated, bounds)
+        res = safety.apply(q, qdot, dt_hold)
+        saturated = res.saturated
+
+    ``saturated`` from the previous tick holds the integral (anti-windup), ``bounds`` lets the other joints take
+    over from one stopped by its limit. The returned array is this object's buffer, overwritten by the next
     call: copy it to keep it.
 
     Telemetry after each step: ``last_k2`` (m²/rad²), ``last_sigma_min`` (m/rad), ``last_error_norm`` (m),
-    ``integral`` (m·s, a copy).
+    ``last_fixed`` (bit mask of joints held at their bound), ``integral`` (m·s, a copy).
     """
 
     def __init__(self, cfg: CLIKConfig, q_min: Sequence[float], q_max: Sequence[float]) -> None:
