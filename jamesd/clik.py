@@ -280,10 +280,10 @@ class CLIK:
         Jl = J.tolist()
         *qd, k2, smin = _dls_core(Jl, v0, v1, v2, qa, self._k_bar, self._sigma_bar, self._exact_null)
         fixed = 0
-        if bounds is not None and not (bounds[0][0] <= qd[0] <= bounds[1][0] and bounds[0][1] <= qd[1] <= bounds[1][1]
-                                       and bounds[0][2] <= qd[2] <= bounds[1][2]
-                                       and bounds[0][3] <= qd[3] <= bounds[1][3]):
+        if bounds is not None:
             lo, hi = bounds
+        if bounds is not None and not (lo[0] <= qd[0] <= hi[0] and lo[1] <= qd[1] <= hi[1]
+                                       and lo[2] <= qd[2] <= hi[2] and lo[3] <= qd[3] <= hi[3]):
             for _ in range(3):  # at most 3 joints held: then one is left to solve for
                 # hold the joint that overshoots its interval by the largest factor (one at a time: holding one
                 # changes what the others need)
