@@ -40,6 +40,7 @@ PWM_MODULUS = 1333  # counts = 100 % duty (facts §3)
 # impedance of the dry-friction constraints: MuJoCo's default (0.9, 0.95) lets a loaded joint creep several
 # degrees per second under a friction that should hold it; near-rigid values stop the creep
 _STIFF_SOLIMP = (0.999, 0.9999, 0.001, 0.5, 2.0)
+_STIFF_EQ_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)  # docs/model.md: mimic violation 0.02-0.04 deg instead of ~2 deg
 
 
 @dataclass(frozen=True)
@@ -172,7 +173,9 @@ class ArmPhysics:
             raise ValueError(f"start posture needs {nj} angles, got {len(start)}")
         path = Path(urdf_path or URDF_PATH)
         spec = mujoco.MjSpec.from_file(str(path))
-        ensure_mimic_equalities(spec, urdf_mimics(path))
+        self._mimics = urdf_mimics(path)
+        ensure_mimic_equalities(spec, self._mimics)
+        self.drive_frame_inertia: dict[str, float] = {}  # joint -> URDF drive-frame inertia about its axis
         self._configure(spec)
         self.model = spec.compile()
         m = self.model
@@ -225,8 +228,9 @@ class ArmPhysics:
         for name, js in by_name.items():
             if name not in primaries:
                 js.limited = mujoco.mjtLimited.mjLIMITED_FALSE  # mimic halves follow q0; its stop governs
-        for eq in spec.equalities:
+        for eq in spec.equalities:  # the mimic couplings: stiff, so the rolling shoulder stays exact (docs/model.md)
             eq.solref = [tc, 1.0]
+            eq.solimp = list(_STIFF_EQ_SOLIMP)
         margin = math.radians(opt.hard_stop_margin_deg)
         for cfg in self.joints:
             js = by_name[cfg.name]
@@ -238,7 +242,7 @@ class ArmPhysics:
             if opt.elastic:
                 shaft = self._add_rotor(spec, js, cfg)
             else:
-                js.armature = self.motor.armature(cfg)
+                js.armature = self._armature(spec, js, cfg)
             # dry friction of the transmission on the motor shaft, as a stiff friction constraint
             shaft.frictionloss = float(shaft.frictionloss) + self.motor.joint_friction(cfg)
             act = spec.add_actuator()
@@ -256,6 +260,30 @@ class ArmPhysics:
                 js.solref_friction = [2.0 * opt.timestep_s, 1.0]
                 js.solimp_friction = list(_STIFF_SOLIMP)
 
+    def _armature(self, spec: mujoco.MjSpec, js: mujoco.MjsJoint, cfg: JointConfig) -> float:
+        """J_m·N², less the inertia the URDF already gives the joint's drive frame (never below 0).
+
+        A drive frame is the child body of the joint whose own child joints are mimics of it (the rolling
+        shoulder's ``shoulder_q0_frame``): it turns with the joint exactly as a rotor does, and docs/model.md puts
+        the q0 drive's reflected rotor inertia there (0.01 kg·m² about the axis).
+        """
+        body = js.parent
+        mimics = {m for m, primary, _, _ in self._mimics if primary == cfg.name}
+        if not any(j.name in mimics for b in body.bodies for j in b.joints):
+            return self.motor.armature(cfg)
+        inertia = np.diag(np.asarray(body.inertia, dtype=float))
+        if body.fullinertia is not None and not np.isnan(body.fullinertia[0]):
+            f = np.asarray(body.fullinertia, dtype=float)  # ixx iyy izz ixy ixz iyz
+            inertia = np.array([[f[0], f[3], f[4]], [f[3], f[1], f[5]], [f[4], f[5], f[2]]])
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, np.asarray(body.iquat, dtype=float))
+        rot = rot.reshape(3, 3)
+        axis = np.asarray(js.axis, dtype=float)
+        axis = axis / np.linalg.norm(axis)
+        about_axis = float(axis @ rot @ inertia @ rot.T @ axis)
+        self.drive_frame_inertia[cfg.name] = about_axis
+        return max(0.0, self.motor.armature(cfg) - about_axis)
+
     def _add_rotor(self, spec: mujoco.MjSpec, link_joint: mujoco.MjsJoint, cfg: JointConfig) -> mujoco.MjsJoint:
         """A motor-side rotor on the link joint's axis, tied to the link by a fixed tendon (spring-damper)."""
         link = link_joint.parent
@@ -272,7 +300,7 @@ class ArmPhysics:
         rj.type = mujoco.mjtJoint.mjJNT_HINGE
         rj.pos = link_joint.pos
         rj.axis = link_joint.axis
-        rj.armature = self.motor.armature(cfg)
+        rj.armature = self.motor.armature(cfg)  # the rotor body is tiny: all of J_m·N² is armature here
         rj.range = link_joint.range
         rj.limited = mujoco.mjtLimited.mjLIMITED_TRUE
         rj.solref_limit = link_joint.solref_limit
