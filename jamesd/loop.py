@@ -230,9 +230,12 @@ class RateClock:
             st.skipped += skipped
             sup = self._warn.ready(now)
             if sup >= 0:
+                row = self._row  # the tick that overran: wake lateness and its phases
+                phases = ", ".join(f"{n} {row[k] * 1e-3:.2f}" for k, n in enumerate(st.phases))
                 log.warning("loop overrun: tick %d ended %.2f ms after its deadline, %d period(s) skipped "
-                            "(%d overruns total%s)", self.tick, (now - self.deadline_ns - self.period_ns) * 1e-6,
-                            skipped, st.overruns, f", {sup} similar warnings suppressed" if sup else "")
+                            "(late %.2f ms; phases ms: %s; %d overruns total%s)", self.tick,
+                            (now - self.deadline_ns - self.period_ns) * 1e-6, skipped, self.late_ns * 1e-6, phases,
+                            st.overruns, f", {sup} similar warnings suppressed" if sup else "")
         self._sleeper.sleep_until(nxt)
         wake = self._now()
         self.tick += 1 + skipped
