@@ -96,13 +96,13 @@ def test_target_far_outside_the_workspace_is_safe() -> None:
     planner = ReferencePlanner(net, 0.01, resync_m=1e9)  # arm follows the reference exactly
     target = np.array([5.0, -3.0, 20.0])
     speeds = []
-    for _ in range(200):
+    for _ in range(600):
         x_ref, xd_ref, u = planner.step(target, planner.x_ref.copy())
         assert np.all(np.isfinite(x_ref)) and np.all(np.abs(u) <= net.U + 1e-12)
         speeds.append(np.abs(xd_ref).max())
-    assert planner.clipped > 0
-    # The trained box bounds the planner's input, so the speed stays within the trained velocity range.
-    assert max(speeds) <= net.in_scale[1] * 1.05
+    assert planner.clipped > 0 and planner.speed_capped > 0
+    # The trained box bounds the planner's input and the speed cap its speed (plus one planner step of u).
+    assert max(speeds) <= net.in_scale[1] + net.U * net.dt + 1e-12
     assert speeds[-1] > 0.0  # and it still heads for the target
 
 

@@ -9,9 +9,11 @@ file serves every such period.
 Anti wind-up: the reference starts from the measured hand on activation (:meth:`ReferencePlanner.reset`) and is
 re-synced to it whenever the measured hand is farther than ``resync_m`` from the reference (arm blocked, at a
 joint limit, saturated), so the reference never runs away from the arm. Inputs outside the trained domain (a
-target beyond the workspace) are clipped to the sampling box ``±in_scale``: the hand heads for the target at the
-trained speeds, gets as near as it can and stays still there. A non-finite target is ignored (the last valid one
-is kept, or the reference holds still if there was none) and counted.
+target beyond the workspace) are clipped to the sampling box ``±in_scale``, and an acceleration component that
+would push the reference speed beyond the trained velocity range is zeroed (speed cap: |ẋ*_j| <= vel_range +
+U·dt), so the hand heads for a far target at a trained speed, gets as near as it can and stays still there.
+A non-finite target is ignored (the last valid one is kept, or the reference holds still if there was none) and
+counted.
 
 Hot path: :meth:`ReferencePlanner.step` allocates no arrays; it returns its internal buffers.
 """
@@ -36,7 +38,8 @@ class ReferencePlanner:
             ``config.PlannerConfig.resync_distance_m``.
 
     Counters (ints, for the status line): ``planner_steps`` (μ_0 evaluations), ``resyncs``, ``bad_targets``
-    (non-finite targets ignored), ``clipped`` (planner steps whose ξ left the trained box).
+    (non-finite targets ignored), ``clipped`` (planner steps whose ξ left the trained box), ``speed_capped``
+    (control components zeroed by the speed cap).
     """
 
     def __init__(self, net: Network, period_s: float, resync_m: float) -> None:
@@ -53,6 +56,7 @@ class ReferencePlanner:
         self._xi_vel = self._xi[VEL[0]:NX:2]  # velocity errors dvx, dvy, dvz
         self._lo = -np.asarray(net.in_scale, dtype=float)
         self._hi = np.asarray(net.in_scale, dtype=float).copy()
+        self._vcap = float(np.min(net.in_scale[VEL]))  # trained velocity range (m/s)
         self.x_ref = np.zeros(NU)  # x* (m)
         self.xd_ref = np.zeros(NU)  # ẋ* (m/s)
         self.u = np.zeros(NU)  # held acceleration (m/s²)
@@ -68,6 +72,7 @@ class ReferencePlanner:
         self.resyncs = 0
         self.bad_targets = 0
         self.clipped = 0
+        self.speed_capped = 0
 
     def reset(self, x_meas: np.ndarray, xd_meas: np.ndarray | None = None) -> None:
         """Start (or restart) the reference at the measured hand position (m) and velocity (m/s, default 0)."""
@@ -115,7 +120,13 @@ class ReferencePlanner:
             if self._z.max() > 1.0:  # outside the trained box: clip to it
                 np.clip(self._xi, self._lo, self._hi, out=self._xi)
                 self.clipped += 1
-            self.u[:] = self._mu0.evaluate()
+            u = self.u
+            u[:] = self._mu0.evaluate()
+            xd, cap = self.xd_ref, self._vcap
+            for j in range(NU):  # speed cap: never accelerate beyond the trained velocity range
+                if (xd[j] >= cap and u[j] > 0.0) or (xd[j] <= -cap and u[j] < 0.0):
+                    u[j] = 0.0
+                    self.speed_capped += 1
             self.planner_steps += 1
         # Exact zero-order-hold integration over one tick h: x += h ẋ + h²/2 u, ẋ += h u.
         np.multiply(self.xd_ref, self._h, out=tmp)
