@@ -497,3 +497,12 @@ def test_a_failing_bus_is_counted_not_fatal() -> None:
     assert emu.advance(0.02) == 20
     emu.run(threading.Event(), duration_s=0.02)
     assert emu.stats.rx_errors >= 2 and emu.stats.tx_errors >= 4 and emu.stats.tx == 0
+
+
+def test_armature_is_the_reflected_rotor_net_of_the_drive_frame() -> None:
+    arm = ArmPhysics(ROBOT)
+    m = MotorModel()
+    assert arm.drive_frame_inertia == {"q0": pytest.approx(0.01)}  # the URDF's shoulder_q0_frame about y
+    armature = [float(arm.model.dof_armature[v]) for v in arm._vadr]
+    assert armature[0] == pytest.approx(max(0.0, m.armature(ROBOT.joints[0]) - 0.01))
+    assert armature[1:] == pytest.approx([m.armature(j) for j in ROBOT.joints[1:]])
