@@ -23,15 +23,18 @@ from tests.e2e_helpers import (
 from tests.zenoh_helpers import endpoint, free_port
 
 
-def _run(*args: str, timeout: float = 60.0, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--zenoh-listen", endpoint(free_port()),
-           *weights_args(), *args]
+def _run(*args: str, timeout: float = 60.0, env: dict[str, str] | None = None,
+         rt: bool = False) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", *([] if rt else ["--no-rt"]), "--zenoh-listen",
+           endpoint(free_port()), *weights_args(), *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
 
 
 def test_bare_virtual_run_prints_a_status_line_each_second_and_exits_0() -> None:
-    r = _run("--duration", "3.5")
+    """What a fresh install runs (`jamesd --virtual`, real-time setup on: applied, or warned about when not
+    permitted), bounded with --duration and on a free port."""
+    r = _run("--duration", "3.5", rt=True)
     assert r.returncode == 0, r.stderr
     lines = [ln for ln in r.stdout.splitlines() if "late" in ln]
     assert len(lines) == 3
@@ -127,3 +130,24 @@ def test_bad_start_options_exit_nonzero_with_a_message(bad: list[str]) -> None:
     r = _run(*bad, "--duration", "2")
     assert r.returncode in (1, 2)
     assert ("loop.period_ms" in r.stderr) or ("nonexistent.npz" in r.stderr)
+
+
+def test_g2_boards_in_velocity_mode_reach_a_target() -> None:
+    import numpy as np
+
+    from jamesd.kinematics import ArmKinematics
+
+    target = np.array(ArmKinematics().fk(np.radians([50.0, -10.0, -20.0, 65.0])))
+    d = start_daemon("--firmware", "g2", "--duration", "30")
+    try:
+        assert d.client.wait_connected(5.0)
+        d.client.send_target(target, seq=1)
+        st = d.client.wait_state(lambda s: s["target_seq"] == 1 and s["err"] is not None and s["err"] < 0.01,
+                                 timeout=15.0)
+        assert st is not None and st["mode"] == "active"
+        assert max(abs(v) for v in st["qd_cmd"]) <= 25.0
+        rc, secs = d.terminate()
+    finally:
+        d.close()
+    assert rc == 0 and secs < 2.0
+    assert "G2" in d.stderr and "command mode velocity" in d.stderr
