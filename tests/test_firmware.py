@@ -556,3 +556,16 @@ def test_board_firmware_is_pure_and_usable_alone() -> None:
     assert pwm0[0] != 0 and all(p <= 0 for p in pwm0[1:])  # moving 1 tick/ms away from a target below: pushes back
     assert all(t[1] == (True, False) for t in a)
     assert sum(1 for t in a for f in t[2] if f[0] == 0x1B1) == 6  # POSITION every 5 ms
+
+
+def test_encoder_counter_wraps_like_an_int32() -> None:
+    from jamesd.emulator.firmware import BoardFirmware
+
+    fw = BoardFirmware(11)
+    fw.handle_frame(0x00B, bytes([code("SET_BCAST_POLICY")]) + struct.pack("<I", 1))
+    fw.tick_1ms((0, 0))
+    fw.handle_frame(0x00B, bytes([code("SET_ENCODER_POSITION")]) + struct.pack("<i", 0x7FFF_FFF0))
+    frames = [f for k in range(1, 11) for f in fw.tick_1ms((100 * k, 0))[1] if f[0] == 0x1B1]
+    got = [struct.unpack("<ii", d)[0] for _, d in frames]
+    assert got == [0x7FFF_FFF0 + 500 - 2 ** 32, 0x7FFF_FFF0 + 1000 - 2 ** 32]  # wrapped, not an overflow
+    assert fw.axes[0].speed == 100  # the 1 ms difference is unaffected by the wrap

@@ -29,6 +29,7 @@ counts of the 1333-count modulus (±1333 = ±100 % duty). Simplifications are li
 
 from __future__ import annotations
 
+import logging
 import struct
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -102,6 +103,8 @@ _REPLY_I16 = struct.Struct("<Bh")
 _REPLY_POS = struct.Struct("<Bih")
 _PID82 = struct.Struct("<BhhhB")
 _REC_PID_ALL = 0x7F  # G2: all seven PID parameters received (kp kd ki ilim ko kr tlim) before enabling
+
+log = logging.getLogger(__name__)
 
 Frame = tuple[int, bytes]
 Handler = Callable[["_Axis", bytes, int, int], None]
@@ -398,7 +401,7 @@ class BoardFirmware:
         self.tables = load_tables().generation(generation)
         self._stored_values: dict[str, tuple[int, ...]] = {}
         self._handlers = self._build_handlers()
-        self.counters = {"accepted": 0, "unknown": 0, "format_error": 0, "mode_error": 0}
+        self.counters = {"accepted": 0, "unknown": 0, "format_error": 0, "mode_error": 0, "handler_error": 0}
 
     # -- public API -----------------------------------------------------------------------------------------------
 
@@ -485,6 +488,8 @@ class BoardFirmware:
         sign-symmetric shift; out = P + D + I + ko, then ENFORCE_LIMITS (:meth:`_saturate`).
         """
         pos = ticks + a.enc_offset
+        if not -0x8000_0000 <= pos <= 0x7FFF_FFFF:
+            pos = ((pos + 0x8000_0000) & 0xFFFF_FFFF) - 0x8000_0000  # the Int32 counter wraps
         speed = pos - a.position
         if not -32768 <= speed <= 32767:
             speed = _wrap16(speed)
@@ -676,7 +681,15 @@ class BoardFirmware:
             self._fmt()
             return True
         self.counters["accepted"] += 1
-        handler(self.axes[1 if data[0] & 0x80 else 0], data, n, ((ident >> 4) & 0x0F) | (self.address << 4))
+        try:
+            handler(self.axes[1 if data[0] & 0x80 else 0], data, n, ((ident >> 4) & 0x0F) | (self.address << 4))
+        except (struct.error, ValueError, IndexError, OverflowError) as exc:
+            # an emulator defect must not take the bus down: count it, record ERROR_UNSPECIFIED, keep running
+            self.counters["handler_error"] += 1
+            self.error = ERROR_UNSPECIFIED
+            if self.counters["handler_error"] == 1:
+                log.error("board %d: handling %s failed: %s (further failures only counted)", self.address,
+                          data.hex(), exc)
         return True
 
     def _bootloader(self, ident: int, data: bytes) -> None:
