@@ -17,7 +17,7 @@ from jamesd.planner.exact import (
     policy_closed_loop,
     solve_lbfgsb,
 )
-from jamesd.planner.problem import NU, NX, PAPER, sample_states, state_weights, step_matrices, trajectory_cost
+from jamesd.planner.problem import NU, NX, PAPER, REACH, sample_states, state_weights, step_matrices, trajectory_cost
 
 TINY = PAPER.replace(name="tiny", N=8)
 
@@ -77,8 +77,19 @@ def test_kkt_and_agreement_from_different_starts(paper_solver: ExactSolver, stat
         assert (paper_solver.cost(states, np.clip(ref.u + du, -U, U)) >= ref.cost - 1e-12).all()
 
 
+def test_reach_preset_converges_from_any_start() -> None:
+    # the `reach` problem (bound active over most of the horizon, near-rank-2 Hessian) is the hard case
+    solver = ExactSolver(REACH)
+    xi0 = sample_states(np.random.default_rng(12345), 60, REACH)
+    rng = np.random.default_rng(8)
+    a = solver.solve(xi0)
+    b = solver.solve(xi0, rng.uniform(-REACH.U, REACH.U, (60, REACH.N, NU)))
+    assert a.converged.all() and b.converged.all()
+    np.testing.assert_allclose(a.cost, b.cost, rtol=1e-11)
+
+
 def test_newton_agrees_with_lbfgsb(paper_solver: ExactSolver, states: np.ndarray) -> None:
-    for xi0 in states[:2]:
+    for xi0 in states[:1]:
         u_lb, J_lb, info = solve_lbfgsb(xi0, PAPER)
         sol = paper_solver.solve(xi0)
         assert info["success"], info

@@ -27,10 +27,11 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from jamesd.planner.problem import (
     NU,
@@ -47,11 +48,16 @@ from jamesd.planner.problem import (
     step_matrices,
 )
 
+_BLAS: ThreadpoolController | None = None
 
-def single_thread_blas() -> threadpool_limits:
-    """Context limiting BLAS/LAPACK to one thread: the solver's many small (60×60) batched products and solves
-    run 10–50× slower with OpenBLAS threads contending on a shared 2-core machine."""
-    return threadpool_limits(limits=1, user_api="blas")
+
+def single_thread_blas() -> Any:
+    """Context limiting BLAS/LAPACK to one thread (≈40 µs): the solver's many small (60×60) batched products and
+    solves run 10–50× slower with OpenBLAS threads contending on a shared 2-core machine."""
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 StagePolicy = Callable[[int, np.ndarray], np.ndarray]
@@ -120,7 +126,6 @@ class ExactSolver:
         eig = np.linalg.eigvalsh(self.Q2)
         if np.any(eig.min(axis=1) <= 1e-12 * eig.max(axis=1)):
             raise ValueError("state weights leave some controls without effect on the cost (a stage weighs nothing)")
-        self._Q2_inv = np.linalg.inv(self.Q2)
         self._Q2_diag = np.diagonal(self.Q2, axis1=1, axis2=2).copy()
 
     # ---------------------------------------------------------------------------------------------------------
@@ -145,12 +150,6 @@ class ExactSolver:
         g = self.alpha * np.tanh(0.5 * self.beta * u) + lp @ self.Hp + lv @ self.Hv
         return J, g
 
-    def _lq_start(self, x0: np.ndarray, ax: np.ndarray) -> np.ndarray:
-        """Clipped minimiser of the quadratic part alone (no control cost): a cheap cold start."""
-        _, g0 = self._cost_grad(x0, np.zeros((x0.shape[0], self.N)), ax)  # c'(0) = 0: the quadratic part's gradient
-        u = -np.einsum("mij,mj->mi", self._Q2_inv[ax], g0)
-        return np.clip(u, -self.U, self.U)
-
     def _newton(self, x0: np.ndarray, u: np.ndarray, ax: np.ndarray) -> tuple[np.ndarray, ...]:
         """Projected Newton on M axis problems; returns u, J, iterations, projected-gradient norm."""
         M, N = u.shape
@@ -159,6 +158,7 @@ class ExactSolver:
         hb = 0.5 * self.beta
         c2 = self.alpha * hb  # c''(u) = α(β/2)·sech²(βu/2)
         iters = np.zeros(M, dtype=int)
+        lam = np.full(M, 1e-6)  # Levenberg term, relative to the Hessian's largest diagonal entry
         pgn = np.full(M, np.inf)
         J = np.empty(M)
         todo = np.arange(M)
@@ -180,17 +180,33 @@ class ExactSolver:
             sech2 = 1.0 / np.cosh(np.minimum(hb * np.abs(us), 350.0)) ** 2
             hdiag = self._Q2_diag[axs] + c2 * sech2  # Hessian diagonal
             Hm = self.Q2[axs]  # a copy, one per problem
-            Hm.reshape(len(todo), N * N)[:, :: N + 1] = hdiag
+            Hm.reshape(len(todo), N * N)[:, :: N + 1] = hdiag + (lam[todo] * hdiag.max(axis=1))[:, None]
+            near = eps.copy()
+            at_bound = (us <= -U + near) | (us >= U - near)
+            d = np.zeros_like(us)
+            fixed = np.zeros_like(active)
+            redo = np.arange(len(todo))
+            for _fix in range(4):
+                # Newton step on the free variables (ε-active ones decoupled: identity rows/columns)
+                act = active[redo]
+                free = ~act
+                Hs = Hm[redo] * (free[:, :, None] & free[:, None, :])
+                Hs.reshape(len(redo), N * N)[:, :: N + 1] += act
+                d[redo] = -np.linalg.solve(Hs, np.where(act, 0.0, g[redo])[..., None])[..., 0]
+                # a free variable on its bound that the step pushes outward is fixed too, and the step recomputed
+                out = free & at_bound[redo] & (((us[redo] <= -U + near[redo]) & (d[redo] < 0))
+                                               | ((us[redo] >= U - near[redo]) & (d[redo] > 0)))
+                rows = out.any(axis=1)
+                if not rows.any():
+                    break
+                fixed[redo[rows]] |= out[rows]
+                active[redo[rows]] |= out[rows]
+                redo = redo[rows]
             gf = np.where(active, 0.0, g)
-            rows = np.flatnonzero(active.any(axis=1))
-            if len(rows):  # decouple the ε-active variables: identity rows/columns in the Newton system
-                free = ~active[rows]
-                sub = Hm[rows] * (free[:, :, None] & free[:, None, :])
-                sub.reshape(len(rows), N * N)[:, :: N + 1] += active[rows]
-                Hm[rows] = sub
-            d = -np.linalg.solve(Hm, gf[..., None])[..., 0]
-            # ε-active variables take a diagonally scaled gradient step: the projection puts them on the bound
-            d = np.where(active, -g / hdiag, d)
+            # ε-active variables take a diagonally scaled gradient step (the projection puts them on the bound);
+            # variables fixed because the step pushed them outward stay where they are
+            active &= ~fixed
+            d = np.where(active, -g / hdiag, np.where(fixed, 0.0, d))
             slope = -(gf * d).sum(axis=1)  # > 0: predicted decrease per unit step of the free variables
             tiny = 1e-13 * np.maximum(1.0, np.abs(Js))  # below this, cost differences are rounding noise
             s = np.ones(len(todo))
@@ -211,6 +227,19 @@ class ExactSolver:
                 unew[idx[ok]] = cand[ok]
                 accepted[idx[ok]] = True
                 s[idx[~ok]] *= 0.5
+            Jnew = np.where(accepted, self._cost(xs, unew, axs), Js)
+            # active-set candidate: the Newton step truncated where the first free variable meets its bound (that
+            # variable joins the active set), ε-active ones moved onto their bounds; kept if it beats the arc
+            with np.errstate(divide="ignore", invalid="ignore"):
+                room = np.where(d > 0, (U - us) / d, np.where(d < 0, (-U - us) / d, np.inf))
+            smax = np.minimum(1.0, np.where(active, np.inf, room).min(axis=1))
+            ut = np.clip(np.where(active, us + d, us + smax[:, None] * d), -U, U)
+            Jt = self._cost(xs, ut, axs)
+            better = (smax > 0) & (Jt < Jnew)
+            unew[better] = ut[better]
+            accepted |= better
+            full = accepted & (s == 1.0)
+            lam[todo] = np.clip(np.where(full, lam[todo] * 0.1, lam[todo] * 10.0), 1e-12, 1.0)
             # a failed search means no representable decrease is left: keep u (the KKT residual is reported)
             stalled = ~accepted
             u[todo] = unew
@@ -238,11 +267,12 @@ class ExactSolver:
         x0 = np.stack([xi0[:, POS], xi0[:, VEL]], axis=-1).reshape(B * NU, 2)  # problem m = b*3 + j
         ax = np.tile(np.arange(NU), B)
         if u_init is None:
-            u = self._lq_start(x0, ax)
+            u = np.zeros((B * NU, self.N))  # cold start (better than the clipped LQ optimum when bounds bind)
         else:
             u_init = np.asarray(u_init, dtype=float).reshape(B, self.N, NU)
             u = np.clip(np.swapaxes(u_init, 1, 2).reshape(B * NU, self.N), -self.U, self.U)
-        u, J, it, pgn = self._newton(x0, u.copy(), ax)
+        with single_thread_blas():
+            u, J, it, pgn = self._newton(x0, u.copy(), ax)
         sol = FHSolution(
             u=np.swapaxes(u.reshape(B, NU, self.N), 1, 2).copy(),
             cost=J.reshape(B, NU).sum(axis=1),
