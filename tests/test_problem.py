@@ -81,7 +81,7 @@ def test_presets() -> None:
         assert min(p.V) > 0 and min(p.VN) > 0 and p.U > 0
     xi = sample_states(np.random.default_rng(1), 2000, REACH)
     assert np.abs(xi[:, POS]).max() <= REACH.pos_range and np.abs(xi[:, 1::2]).max() <= REACH.vel_range
-    np.testing.assert_array_equal(REACH.in_scale, [0.6, 0.5] * 3)
+    np.testing.assert_array_equal(REACH.in_scale, [0.6, 0.25] * 3)
 
 
 def _directions() -> np.ndarray:

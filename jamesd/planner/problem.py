@@ -73,7 +73,9 @@ PAPER = Preset(name="paper")
 # distance in 3 s. `reach` weighs mainly the end of the horizon (VN, position 10× velocity), keeps a small running
 # pull, and bounds the hand acceleration to 0.3 m/s², which shapes an accelerate-then-brake profile: a still
 # target 0.30 m away (any direction) is within 1 cm after 2.2–2.3 s, ≤ 1.1 mm overshoot, peak hand speed
-# 0.23 m/s (the analysis and the tables are in weights/README.md).
+# 0.23 m/s (the analysis and the tables are in weights/README.md). Initial velocities are sampled in ±0.25 m/s, the
+# speeds this closed loop and the arm (±25 °/s joints) actually reach: training concentrates where the planner
+# runs, and the online planner's speed cap (vel_range + U·dt per axis) then bounds the reference speed.
 REACH = Preset(
     name="reach",
     alpha=0.02,
@@ -81,6 +83,7 @@ REACH = Preset(
     V=(0.1, 0.01) * 3,
     VN=(500.0, 50.0) * 3,
     U=0.3,
+    vel_range=0.25,
 )
 
 PRESETS: dict[str, Preset] = {"paper": PAPER, "reach": REACH}
