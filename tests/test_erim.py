@@ -72,6 +72,33 @@ def test_weight_gradient_matches_finite_differences() -> None:
     np.testing.assert_allclose(grad, num, rtol=1e-5, atol=1e-7 * np.abs(num).max())
 
 
+def test_weighted_gradient_matches_finite_differences() -> None:
+    theta = _theta(seed=21)
+    xi0 = sample_states(np.random.default_rng(22), 6, TINY)
+    w = np.array([1.0, 30.0, 0.5, 2.0, 1e3, 1.0])
+    grad = np.zeros_like(theta)
+    erim.Chain(TINY, 6).loss_grad(theta, xi0, grad, w)
+
+    def wcost(t: np.ndarray) -> float:
+        c = erim.Chain(TINY, 6)
+        c.forward(t, xi0)
+        return float((w * c.cost()).mean())
+
+    d = np.random.default_rng(23).standard_normal(theta.size)
+    eps = 1e-6
+    assert float(grad @ d) == pytest.approx((wcost(theta + eps * d) - wcost(theta - eps * d)) / (2 * eps), rel=1e-6)
+
+
+def test_near_target_sampling_scales_and_weights() -> None:
+    cfg = erim.TrainConfig(batch=40, near_fraction=0.5, near_scale=0.01)
+    xi, w = erim.draw_states(np.random.default_rng(0), 50, cfg, PAPER)
+    assert xi.shape == (50, 40, 6) and w.shape == (50, 40)
+    scale = np.sqrt(1.0 / w[:, :20])
+    assert scale.min() >= 0.01 and scale.max() <= 1.0 and np.all(w[:, 20:] == 1.0)
+    assert np.all(np.abs(xi[:, :20]) <= scale[:, :, None] * PAPER.in_scale + 1e-15)
+    assert erim.draw_states(np.random.default_rng(0), 5, erim.TrainConfig(batch=40), PAPER)[1] is None
+
+
 def test_gradient_through_the_full_chain_wrt_initial_state() -> None:
     p = PAPER.replace(name="chain", N=20, nu=7)  # a longer chain
     theta = _theta(p, seed=4)

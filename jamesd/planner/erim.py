@@ -174,8 +174,12 @@ class Chain:
         state = np.einsum("nbj,nj,nbj->b", self.X[1:], self.W, self.X[1:])
         return ctrl + state
 
-    def loss_grad(self, theta: np.ndarray, xi0: np.ndarray, grad: np.ndarray) -> None:
-        """Forward + backward: writes ∂J̄/∂θ (batch mean) into ``grad`` and λ_0 = ∂J/∂ξ_0 into ``self.lam0``."""
+    def loss_grad(self, theta: np.ndarray, xi0: np.ndarray, grad: np.ndarray,
+                  weights: np.ndarray | None = None) -> None:
+        """Forward + backward: writes ∂J̄/∂θ into ``grad`` and λ_0 = ∂J/∂ξ_0 into ``self.lam0``.
+
+        J̄ = (1/B) Σ_b w_b J_b, the batch mean with optional per-sample weights ``weights`` [B] (default 1).
+        """
         p = self.p
         N, nu = p.N, p.nu
         self.forward(theta, xi0)
@@ -190,6 +194,8 @@ class Chain:
         _expit(gT, out=gT)
         gT -= 0.5
         gT *= 2.0 * p.alpha * p.U  # ∂c/∂t = U α tanh(β u / 2) = U α (2σ(β u) − 1)
+        if weights is not None:  # every source of the recursion scales with the sample's weight
+            gT *= weights[None, :, None]
         np.multiply(T, T, out=dT)
         np.subtract(1.0, dT, out=dT)  # tanh' of the output layer
         np.multiply(self.S1[:, :, :nu], 2.0, out=H)
@@ -199,6 +205,9 @@ class Chain:
         np.multiply(K, self.inv_scale, out=Mb[:, NX:NX + nu, :])
         L[:, :, NX + nu:] = X[:N]
         np.multiply(X[N], 2.0 * self.W[N - 1], out=L[N - 1, :, :NX])  # λ_N = ∂h_N/∂ξ_N
+        if weights is not None:
+            L[:, :, NX + nu:] *= weights[None, :, None]
+            L[N - 1, :, :NX] *= weights[:, None]
         tmp3, tmp_nu, DA2, DA1 = self._tmp3, self._tmp_nu, self.DA2, self.DA1
         for i in range(N - 1, -1, -1):
             np.matmul(L[i, :, :NX], self.UB, out=tmp3)  # λ_{i+1} ∂f/∂t_i
@@ -254,6 +263,10 @@ class TrainConfig:
         momentum: η of eq. (5) (sgd only).
         adam_beta1, adam_beta2, adam_eps: Adam's moment decays and denominator guard.
         seed: seed of the initialisation and of the sample streams.
+        near_fraction: fraction of each mini-batch drawn near the target: the uniform state scaled by a
+            log-uniform factor s in [near_scale, 1] and weighted 1/s² (so small errors, where the RH law μ_0 spends
+            the end of every reach, weigh like large ones). 0 = the paper's uniform sampling.
+        near_scale: smallest scale factor of the near-target samples.
         precision: ``float64`` or ``float32``: arithmetic of the unrolled chain (parameters, optimiser state and
             gradient accumulation are float64 either way; float32 is ~1.3× faster here).
         workers: training processes (parameter averaging between them).
@@ -271,6 +284,8 @@ class TrainConfig:
     adam_beta2: float = 0.999
     adam_eps: float = 1e-8
     seed: int = 0
+    near_fraction: float = 0.0
+    near_scale: float = 0.01
     precision: str = "float64"
     workers: int = 2
     sync_every: int = 20
@@ -286,6 +301,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if not (self.lr > 0 and self.lr_final > 0):
             raise ValueError("lr and lr_final must be > 0")
+        if not 0.0 <= self.near_fraction <= 1.0:
+            raise ValueError("near_fraction must be in [0, 1]")
+        if not 0.0 < self.near_scale <= 1.0:
+            raise ValueError("near_scale must be in (0, 1]")
         if not 0.0 <= self.momentum < 1.0:
             raise ValueError("momentum must be in [0, 1)")
 
@@ -442,9 +461,9 @@ def _run_blocks(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, start
         block = k // every
         rng = _worker_rng(cfg.seed, rank, block)
         n_here = min(every * (block + 1), steps) - k
-        xi = sample_states(rng, n_here * cfg.batch, p).reshape(n_here, cfg.batch, NX)
+        xi, w = draw_states(rng, n_here, cfg, p)
         for j in range(n_here):
-            chain.loss_grad(opt.theta, xi[j], grad)
+            chain.loss_grad(opt.theta, xi[j], grad, None if w is None else w[j])
             opt.step(grad, k + j)
         k += n_here
         c = float(chain.cost().mean())
@@ -454,6 +473,25 @@ def _run_blocks(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, start
         if stop:
             break
     return k, run_cost
+
+
+def draw_states(rng: np.random.Generator, n_batches: int, cfg: TrainConfig,
+                p: Preset) -> tuple[np.ndarray, np.ndarray | None]:
+    """Initial states [n_batches, B, 6] of the training distribution and their weights [n_batches, B] (or None).
+
+    Uniform over the preset's box; with ``near_fraction`` > 0 the first part of each batch is scaled toward the
+    target by log-uniform factors s in [near_scale, 1] and weighted 1/s² (see TrainConfig).
+    """
+    B = cfg.batch
+    xi = sample_states(rng, n_batches * B, p).reshape(n_batches, B, NX)
+    m = round(cfg.near_fraction * B)
+    if m == 0:
+        return xi, None
+    s = np.exp(rng.uniform(math.log(cfg.near_scale), 0.0, size=(n_batches, m)))
+    xi[:, :m] *= s[:, :, None]
+    w = np.ones((n_batches, B))
+    w[:, :m] = 1.0 / (s * s)
+    return xi, w
 
 
 def _child(p: Preset, cfg: TrainConfig, rank: int, shm_name: str, size: int, start_step: int,
