@@ -5,10 +5,10 @@ Run the daemon, then this script::
     jamesd --virtual &
     python examples/vision_publisher.py --jumps 5
 
-Each target is a hand position the arm can reach (the forward kinematics of a random posture well inside the
-joint limits), held still for a random 3–6 s, then replaced. Like a camera it republishes the current target at
-``--rate`` Hz (only the newest sample matters to jamesd). It prints, per target, the closest the hand came and
-how long it took to get within 1 cm, from the daemon's state stream.
+Each target is a hand position the arm can reach (the forward kinematics of a random posture near the start
+posture, inside the joint limits), held still for a random 3–6 s, then replaced. Like a camera it republishes
+the current target at ``--rate`` Hz (only the newest sample matters to jamesd). It prints, per target, the
+closest the hand came and how long it took to get within 1 cm, from the daemon's state stream.
 """
 
 from __future__ import annotations
@@ -24,14 +24,20 @@ from jamesd.config import RobotConfig
 from jamesd.kinematics import ArmKinematics
 
 
-def reachable_targets(n: int, seed: int, margin_deg: float = 15.0) -> np.ndarray:
-    """``n`` hand positions [n, 3] (m) of random postures at least ``margin_deg`` inside every joint limit."""
-    kin = ArmKinematics(RobotConfig())
+def reachable_targets(n: int, seed: int, spread_deg: float = 25.0, margin_deg: float = 10.0) -> np.ndarray:
+    """``n`` hand positions [n, 3] (m): postures within ``spread_deg`` of the start posture (in front of the
+    robot, where the arm works against gravity comfortably), at least ``margin_deg`` inside every joint limit."""
+    robot = RobotConfig()
+    kin = ArmKinematics(robot)
     rng = np.random.default_rng(seed)
     m = np.radians(margin_deg)
-    out = []
+    q0 = np.radians(robot.start_q_deg)
+    s = np.radians(spread_deg)
+    lo = np.maximum(kin.q_min + m, q0 - s)
+    hi = np.minimum(kin.q_max - m, q0 + s)
+    out: list[np.ndarray] = []
     while len(out) < n:
-        q = rng.uniform(kin.q_min + m, kin.q_max - m)
+        q = rng.uniform(lo, hi)
         x = np.array(kin.fk(q))
         if not out or np.linalg.norm(x - out[-1]) > 0.08:  # a visible jump
             out.append(x)

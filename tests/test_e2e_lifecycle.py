@@ -151,3 +151,17 @@ def test_g2_boards_in_velocity_mode_reach_a_target() -> None:
         d.close()
     assert rc == 0 and secs < 2.0
     assert "G2" in d.stderr and "command mode velocity" in d.stderr
+
+
+def test_the_fig7_example_vision_publisher_drives_the_daemon() -> None:
+    """examples/vision_publisher.py (the paper's Fig. 7 task) against the daemon: every jump reached within 1 cm."""
+    root = Path(__file__).resolve().parents[1]
+    d = start_daemon("--duration", "60")
+    try:
+        r = subprocess.run([sys.executable, str(root / "examples" / "vision_publisher.py"), "--connect", d.endpoint,
+                            "--jumps", "2", "--min-hold", "6", "--max-hold", "6.5"],
+                           capture_output=True, text=True, timeout=60)
+    finally:
+        d.close()
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.count("within 1 cm after") == 2 and "never" not in r.stdout
