@@ -146,7 +146,7 @@ class Daemon:
     def configure(self) -> None:
         """unconfigured → inactive; raises StartupError with a message naming what failed."""
         from jamesd.clik import CLIK
-        from jamesd.kinematics import ArmKinematics
+        from jamesd.kinematics import ArmKinematics, KinematicsError
         from jamesd.planner import network
         from jamesd.planner.rh import ReferencePlanner
         from jamesd.safety import SafetyLayer
@@ -158,26 +158,40 @@ class Daemon:
         except network.WeightsError as exc:
             raise StartupError(f"planner weights: {exc}") from None
         self.weights_path = weights
-        self.kin = ArmKinematics(cfg.robot)
+        try:
+            self.kin = ArmKinematics(cfg.robot)
+        except (KinematicsError, OSError, ValueError) as exc:
+            raise StartupError(f"kinematic model: {exc}") from None
         self.q_min = np.asarray(self.kin.q_min, dtype=float)
         self.q_max = np.asarray(self.kin.q_max, dtype=float)
-        self.clik = CLIK(cfg.clik, self.q_min, self.q_max)
-        self.safety = SafetyLayer(cfg.safety, self.q_min, self.q_max)
-        self.planner = ReferencePlanner(self.net, self.period_s, cfg.planner.resync_distance_m)
+        try:
+            self.clik = CLIK(cfg.clik, self.q_min, self.q_max)
+            self.safety = SafetyLayer(cfg.safety, self.q_min, self.q_max)
+            self.planner = ReferencePlanner(self.net, self.period_s, cfg.planner.resync_distance_m)
+        except (network.WeightsError, ValueError) as exc:
+            raise StartupError(f"controller: {exc}") from None
         # the safety layer bounds the command over the longer of the period and the position look-ahead
         self.safety_dt = max(self.period_s, cfg.can.lookahead_s)
 
         if self.opts.record_dir is not None:
+            self._open_recorder(weights)
+        self._open_hardware()
+        self._open_zenoh()
+        self.mode = Mode.INACTIVE
+        log.info("configured: %s, period %.1f ms, weights %s", self._hw_desc, cfg.loop.period_ms, weights.name)
+
+    def _open_recorder(self, weights: Path) -> None:
+        cfg = self.cfg
+        assert self.opts.record_dir is not None
+        try:
             self.recorder = Recorder(self.opts.record_dir, cfg, {
                 "argv": list(self.opts.argv), "version": __version__, "virtual": self.opts.virtual,
                 "period_ms": cfg.loop.period_ms, "weights": str(weights), "weights_sha256": sha256_file(weights),
                 "can": {"interface": "virtual" if self.opts.virtual else cfg.can.interface,
                         "channel": self.opts.virtual_channel if self.opts.virtual else cfg.can.channel},
             })
-        self._open_hardware()
-        self._open_zenoh()
-        self.mode = Mode.INACTIVE
-        log.info("configured: %s, period %.1f ms, weights %s", self._hw_desc, cfg.loop.period_ms, weights.name)
+        except OSError as exc:
+            raise StartupError(f"cannot write the recording in {self.opts.record_dir}: {exc}") from None
 
     def _open_hardware(self) -> None:
         from jamesd.can.boards import BoardDriver, BoardError
@@ -196,8 +210,11 @@ class Daemon:
             can_cfg = dataclasses.replace(cfg.can, interface="virtual", channel=self.opts.virtual_channel)
             emu_bus = can.Bus(interface="virtual", channel=self.opts.virtual_channel, receive_own_messages=False)
             self._closers.append(emu_bus.shutdown)
-            self.emulator = Emulator(cfg, emu_bus, firmware=self.opts.emulator_firmware,
-                                     faults=self.opts.emulator_faults)
+            try:
+                self.emulator = Emulator(cfg, emu_bus, firmware=self.opts.emulator_firmware,
+                                         faults=self.opts.emulator_faults)
+            except ValueError as exc:
+                raise StartupError(f"emulator: {exc}") from None
         try:
             self.bus = open_bus(can_cfg, record=rec)
         except BusError as exc:
@@ -261,6 +278,7 @@ class Daemon:
             raise StartupError(str(exc)) from None
         self._q_hold = np.array(fb.q, dtype=float)
         self._q_ref = self._q_hold.copy()
+        self._dq = np.zeros_like(self._q_ref)
         self._ref_band = math.radians(REF_BAND_DEG)
         if not np.all(np.isfinite(self._q_hold)):
             raise StartupError(f"non-finite joint angles after enabling the boards: {fb.q}")
@@ -360,7 +378,12 @@ class Daemon:
         clock.start()
         while True:
             skipped = clock.wait()
-            self._tick(skipped, enc)
+            try:
+                self._tick(skipped, enc)
+            except Exception as exc:  # a bug must not leave the arm moving: stop it and report, like a fault
+                log.exception("internal error in the tick")
+                if self.mode != Mode.FAULT:
+                    self._enter_fault(f"internal error: {type(exc).__name__}: {exc}")
             n += 1
             packed = enc.pack()
             if self.recorder is not None:
@@ -451,7 +474,8 @@ class Daemon:
         if follow:
             self.driver.command(self._qd_cmd, qr, now)
             # q_ref advances by exactly the safe command, stays within a band of the measured q and the limits
-            qr += self._qd_cmd * dt
+            np.multiply(self._qd_cmd, dt, out=self._dq)
+            qr += self._dq
             np.clip(qr, q - self._ref_band, q + self._ref_band, out=qr)
             np.clip(qr, self.q_min, self.q_max, out=qr)
         else:
@@ -574,7 +598,10 @@ class Daemon:
         if self.faults:
             line += f" FAULT {self.faults[-1]}"
         if out is not None:
-            print(line, file=out, flush=True)
+            try:
+                print(line, file=out, flush=True)
+            except OSError:  # stdout closed (e.g. piped into `head`): stop printing, keep running
+                self.opts.status_out = None
         self.notifier.status(line)
 
 
