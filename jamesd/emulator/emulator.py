@@ -135,6 +135,10 @@ class Emulator:
         self._silent: set[int] = set()
         self._events = self._schedule()
         self._faulty_tx = bool(self.faults.drop or self.faults.corrupt or self.faults.delay_ms)
+        # onsets of the link faults, in cycles (ms)
+        self._drop_from = _ms(self.faults.drop_from_s)
+        self._delay_from = _ms(self.faults.delay_from_s)
+        self._corrupt_from = _ms(self.faults.corrupt_from_s)
         self.view = view
 
     # -- public API -----------------------------------------------------------------------------------------------
@@ -251,16 +255,17 @@ class Emulator:
         if self._faulty_tx:
             f = self.faults
             rng = self._rng
-            if f.drop and rng.random() < f.drop:
+            ms = self._ms
+            if f.drop and ms >= self._drop_from and rng.random() < f.drop:
                 self.stats.dropped += 1
                 return
-            if f.corrupt and data and rng.random() < f.corrupt:
+            if f.corrupt and data and ms >= self._corrupt_from and rng.random() < f.corrupt:
                 buf = bytearray(data)
                 buf[rng.randrange(len(buf))] ^= rng.randrange(1, 256)
                 data = bytes(buf)
                 self.stats.corrupted += 1
-            if f.delay_ms:
-                self._delayed.append((self._ms + f.delay_ms, ident, data))
+            if f.delay_ms and ms >= self._delay_from:
+                self._delayed.append((ms + f.delay_ms, ident, data))
                 return
         self._transmit(ident, data)
 
@@ -304,7 +309,7 @@ class Emulator:
             self.stats.rx_ignored += 1
             return
         drop = self.faults.drop
-        if drop and self._rng.random() < drop:
+        if drop and self._ms >= self._drop_from and self._rng.random() < drop:
             self.stats.dropped += 1
             return
         ident = msg.arbitration_id

@@ -7,6 +7,8 @@ random generator, so a run with the same configuration is the same run. Every fa
 * ``delay_ms=N``: each frame a board sends leaves N ms late (replies and broadcasts);
 * ``corrupt=P``: each frame a board sends has one payload byte XOR-ed with a random non-zero value, with
   probability P (the bytes change, the length stays);
+* ``drop``, ``delay_ms`` and ``corrupt`` take an optional onset, e.g. ``drop=0.1@4``: from 4 s on (a link that
+  degrades after the bring-up); without it they apply from the start;
 * ``silent=B@T``: board B stops transmitting from T seconds on (it still receives and runs);
 * ``stuck=J@T``: the encoder of joint J (``q0``..``q3`` or its index) freezes from T seconds on;
 * ``fault=B:A:KIND@T``: fault bits raised on board B, axis A at T seconds: ``overcurrent`` (the axis trips to
@@ -71,6 +73,7 @@ class FaultConfig:
         stuck: joint index -> time (s) from which its encoder reading freezes.
         bits: fault bits to raise.
         seed: seed of the random generator behind drop/corrupt.
+        drop_from_s, delay_from_s, corrupt_from_s: simulated time (s) from which drop/delay_ms/corrupt apply.
     """
 
     drop: float = 0.0
@@ -80,6 +83,9 @@ class FaultConfig:
     stuck: tuple[tuple[int, float], ...] = ()
     bits: tuple[FaultBit, ...] = ()
     seed: int = field(default=0)
+    drop_from_s: float = 0.0
+    delay_from_s: float = 0.0
+    corrupt_from_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("drop", "corrupt"):
@@ -88,6 +94,10 @@ class FaultConfig:
                 raise FaultSpecError(f"{name}: a probability must be within 0..1, not {v}")
         if self.delay_ms < 0:
             raise FaultSpecError(f"delay_ms: must be >= 0, not {self.delay_ms}")
+        for name in ("drop_from_s", "delay_from_s", "corrupt_from_s"):
+            if not getattr(self, name) >= 0:
+                raise FaultSpecError(f"{name.removesuffix('_from_s')}: the onset must be >= 0 s, "
+                                     f"not {getattr(self, name)}")
         for what, items in (("silent", self.silent), ("stuck", self.stuck)):
             for _, t in items:
                 if t < 0:
@@ -120,9 +130,11 @@ class FaultConfig:
             if not sep or not value:
                 raise FaultSpecError(f"{item!r}: expected KEY=VALUE")
             try:
-                if key in ("drop", "corrupt"):
-                    kwargs[key] = float(value)
-                elif key in ("delay_ms", "seed"):
+                if key in ("drop", "corrupt", "delay_ms"):
+                    v, at = _at(value)
+                    kwargs[key] = float(v) if key != "delay_ms" else int(v)
+                    kwargs[f"{key.removesuffix('_ms')}_from_s"] = at
+                elif key == "seed":
                     kwargs[key] = int(value)
                 elif key == "silent":
                     who, at = _at(value)
