@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import struct
 import time
 from pathlib import Path
 from typing import Any
@@ -213,6 +214,28 @@ def test_can_log_commands_within_speed_and_limits(session: Session) -> None:
                 deg_s = abs(vel) / (1 << CFG.robot.vel_shift) * 1000.0 / j.encoder
                 assert deg_s <= QD_MAX + 1.0, f"{j.name}: VELOCITY_MOVE at {deg_s:.2f} deg/s"
     assert moves > 4 * 1000
+
+
+def test_can_log_decodes_with_the_dbc(session: Session) -> None:
+    """cantools with firmware_proto/james_mc.dbc agrees with the facts-based decoding of every motion command
+    and position broadcast in the log."""
+    import cantools
+
+    assert session.record is not None
+    db = cantools.database.load_file(str(Path(__file__).resolve().parents[1] / "firmware_proto" / "james_mc.dbc"))
+    frames = read_can_log(session.record / "can.log")
+    checked = 0
+    for f in frames:
+        if not f.rx and f.ident < 0x10 and f.data and (f.data[0] & 0x7F) == POSITION_MOVE:
+            got = db.decode_message(f.ident, f.data, decode_choices=False, allow_truncated=True)
+            assert (got["POSITION_MOVE_position"], got["POSITION_MOVE_speed"]) == position_move(f.data)
+            assert got["axis"] == f.data[0] >> 7
+            checked += 1
+        elif f.rx and (f.ident & 0x70F) == 0x101:
+            got = db.decode_message(f.ident, f.data, decode_choices=False)
+            assert (got["position0"], got["position1"]) == struct.unpack("<ii", f.data)
+            checked += 1
+    assert checked > 5000
 
 
 def test_can_log_measured_positions_within_limits(session: Session) -> None:
