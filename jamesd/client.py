@@ -29,16 +29,21 @@ DEFAULT_CONNECT: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
 
 def client_config(connect: Sequence[str] = DEFAULT_CONNECT, listen: Sequence[str] = (), mode: str = "peer",
                   config_file: str | None = None, multicast_scouting: bool = False) -> zenoh.Config:
-    """A zenoh.Config for a client process: connect to the daemon's endpoint, no multicast scouting."""
+    """A zenoh.Config for a client process: connect to the daemon's endpoint, no multicast scouting.
+
+    Without a file and without ``listen`` the process listens nowhere (Zenoh's peer default would listen on every
+    interface on a random port): it only dials out to ``connect``.
+    """
     if config_file:
         cfg = zenoh.Config.from_file(config_file)
     else:
         cfg = zenoh.Config()
         cfg.insert_json5("mode", json.dumps(mode))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
+    if listen and config_file:
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return cfg
 

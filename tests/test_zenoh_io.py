@@ -132,3 +132,12 @@ def test_port_in_use_is_a_clear_error() -> None:
     finally:
         io.close()
     assert isinstance(zenoh.Config(), zenoh.Config)
+
+
+def test_client_listens_nowhere_by_default() -> None:
+    from jamesd.client import client_config
+
+    cfg = client_config(("tcp/127.0.0.1:7447",))
+    assert json.loads(cfg.get_json("listen/endpoints")) == []
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
