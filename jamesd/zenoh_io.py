@@ -32,7 +32,8 @@ class ZenohSetupError(RuntimeError):
 def make_config(zc: ZenohConfig) -> zenoh.Config:
     """A zenoh.Config from ours: the JSON5 file (if any) as the base, then mode, scouting and endpoints.
 
-    Without a file: ``mode``, ``scouting/multicast/enabled`` and ``listen``/``connect`` are set from ``zc``.
+    Without a file: ``mode``, ``scouting/multicast/enabled`` and ``listen``/``connect`` are set from ``zc``
+    (an empty ``listen`` means listening nowhere, not Zenoh's every-interface default).
     With a file: the file decides mode and scouting; ``zc.listen``/``zc.connect`` are appended to its endpoints.
     """
     try:
@@ -43,8 +44,8 @@ def make_config(zc: ZenohConfig) -> zenoh.Config:
             cfg.insert_json5("mode", json.dumps(zc.mode))
             cfg.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
         for key, eps in (("listen/endpoints", zc.listen), ("connect/endpoints", zc.connect)):
-            if not eps:
-                continue
+            if not eps and zc.config_file:
+                continue  # the file's own endpoints stand (without a file: empty means none, not Zenoh's default)
             base = _endpoint_list(cfg, key) if zc.config_file else []
             cfg.insert_json5(key, json.dumps(base + [e for e in eps if e not in base]))
     except (zenoh.ZError, OSError, ValueError) as exc:

@@ -141,3 +141,8 @@ def test_client_listens_nowhere_by_default() -> None:
     assert json.loads(cfg.get_json("listen/endpoints")) == []
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+
+
+def test_empty_listen_means_nowhere_without_a_file() -> None:
+    cfg = make_config(ZenohConfig(listen=(), connect=("tcp/127.0.0.1:7000",)))
+    assert json.loads(cfg.get_json("listen/endpoints")) == []
