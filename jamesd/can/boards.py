@@ -71,6 +71,11 @@ _CONFIG_STEPS: tuple[tuple[str, str, str], ...] = (
     ("SET_SCALE", "GET_SCALE", "scale"),
     ("SET_TLIM", "GET_TLIM", "tlim"),
 )
+POSITION_JUMP_DEG = 2.0
+"""A POSITION reading further than this (board deg) from the joint's previous accepted one is implausible and
+rejected: consecutive broadcasts are 5 ms apart, and 2° in 5 ms is 400 °/s, far beyond the arm. A corrupted
+payload byte above the lowest moves the reading by ≥ 19° (256 ticks × 1/encoder). A reading that stays
+implausible leaves the board's position feedback stale, so the staleness watchdog stops the arm."""
 _FEEDBACK_BROADCASTS = ("POSITION", "PID_VAL", "STATUS", "VELOCITY")
 _G1_BOARD_TYPE_2DC = 2
 
@@ -120,7 +125,8 @@ class Feedback:
     -inf before the first), ``age_s`` / ``position_age_s`` (``now`` minus those, updated by poll),
     ``can_status`` and ``board_status`` (STATUS bytes).
     ``frames`` / ``rejected`` count decoded and rejected frames; ``overflows`` the boards' OVERFLOW broadcasts;
-    ``foreign_commands`` commands to the boards sent by another node (a second master on the bus).
+    ``foreign_commands`` commands to the boards sent by another node (a second master on the bus);
+    ``implausible`` POSITION readings rejected because they jumped more than :data:`POSITION_JUMP_DEG`.
     """
 
     def __init__(self, n_joints: int, boards: tuple[int, ...]) -> None:
@@ -142,6 +148,7 @@ class Feedback:
         self.rejected = 0
         self.overflows = 0
         self.foreign_commands = 0
+        self.implausible = 0
 
     @property
     def any_fault(self) -> bool:
@@ -187,6 +194,8 @@ class BoardDriver:
         self._a = [j.sign * j.encoder * 180.0 / math.pi for j in robot.joints]   # Python floats: hot path
         self._b = [(j.offset + j.zero) * j.encoder for j in robot.joints]
         self._measured = [0] * n   # newest POSITION ticks per joint (mirror of feedback.ticks)
+        self._seen = [False] * n   # a POSITION reading was accepted for the joint
+        self._jump_ticks = [POSITION_JUMP_DEG * j.encoder for j in robot.joints]
         self._enc = np.array([j.encoder for j in robot.joints])
         self._joint_at: dict[tuple[int, int], int] = {(j.board, j.channel): i for i, j in enumerate(robot.joints)}
         lim = [sorted((j.ticks(j.q_min), j.ticks(j.q_max))) for j in robot.joints]
@@ -517,9 +526,9 @@ class BoardDriver:
         if bi is not None:
             fb.last_rx[bi] = now
         if tm is PositionBroadcast:
-            self._axis(board, 0, m.ticks0)
-            self._axis(board, 1, m.ticks1)
-            if bi is not None:
+            ok0 = self._axis(board, 0, m.ticks0)
+            ok1 = self._axis(board, 1, m.ticks1)
+            if bi is not None and ok0 and ok1:  # an implausible reading does not count as fresh feedback
                 fb.last_position[bi] = now
         elif tm is VelocityBroadcast:
             for ch, v in ((0, m.speed0), (1, m.speed1)):
@@ -546,10 +555,18 @@ class BoardDriver:
             fb.overflows += 1
         return m
 
-    def _axis(self, board: int, ch: int, ticks: int) -> None:
+    def _axis(self, board: int, ch: int, ticks: int) -> bool:
+        """Take one POSITION reading; False (counted in ``implausible``) when it jumps more than
+        :data:`POSITION_JUMP_DEG` from the joint's previous accepted reading."""
         i = self._joint_at.get((board, ch))
-        if i is not None:
-            fb = self.feedback
-            self._measured[i] = ticks
-            fb.ticks[i] = ticks
-            fb.q[i] = (ticks - self._b[i]) / self._a[i]
+        if i is None:
+            return True
+        fb = self.feedback
+        if self._seen[i] and abs(ticks - self._measured[i]) > self._jump_ticks[i]:
+            fb.implausible += 1
+            return False
+        self._seen[i] = True
+        self._measured[i] = ticks
+        fb.ticks[i] = ticks
+        fb.q[i] = (ticks - self._b[i]) / self._a[i]
+        return True
