@@ -643,7 +643,7 @@ def heldout_cost(theta: np.ndarray, p: Preset, n: int = 10_000, seed: int = 999)
 
 def export(result: TrainResult, p: Preset, cfg: TrainConfig, out: str | Path, *,
            certify: bool = True, certify_kwargs: dict[str, Any] | None = None,
-           log: TextIO | None = None) -> network.Network:
+           log: TextIO | None = None, extra_meta: dict[str, Any] | None = None) -> network.Network:
     """Write the weights file for a training result, with its record and (by default) its certificate.
 
     The certificate is :func:`jamesd.planner.exact.certify` of the trained chain (FH and RH gaps against the exact
@@ -660,6 +660,7 @@ def export(result: TrainResult, p: Preset, cfg: TrainConfig, out: str | Path, *,
         "package_version": jamesd.__version__,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "host": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "numpy": np.__version__},
+        **(extra_meta or {}),
     }
     net = to_network(result.theta, p, meta)
     if certify:

@@ -220,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     net = erim.export(result, preset, cfg, args.out, certify=not args.no_certify,
                       certify_kwargs={"n_fh": args.cert_fh, "n_rh": args.cert_rh, "rh_steps": args.cert_steps},
-                      log=log)
+                      log=log, extra_meta={"command": " ".join(["jamesd-train", *(sys.argv[1:] if argv is None
+                                                                                    else argv)])})
     side = args.out.with_suffix(".json")
     side.write_text(json.dumps(net.meta, indent=2, sort_keys=True) + "\n")
     summary = {"out": str(args.out), "samples": result.samples, "seconds": round(result.seconds, 1),
