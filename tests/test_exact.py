@@ -176,3 +176,21 @@ def test_certify_sees_a_suboptimal_policy() -> None:
     # a different seed draws different held-out states
     other = certify(exact, TINY, n_fh=5, n_rh=2, rh_steps=5, seed=2)
     assert other["fh"]["mean_cost_exact"] != cert["fh"]["mean_cost_exact"]
+
+
+def test_benchmark_reach_and_arm_sections(tmp_path) -> None:
+    """benchmarks/planner.py as a user runs it (the step-response and arm-speed sections, quick sizes)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "planner.py"
+    spec = importlib.util.spec_from_file_location("planner_benchmark", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "bench.json"
+    assert mod.main(["--only", "reach", "--only", "arm", "--quick", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["reach"]["paper"]["x"]["closure"]["3s"] < 0.1  # the paper preset brakes along x
+    assert all(r["time_within_1cm_s"] <= 2.5 for r in rep["reach"]["reach"].values())
+    arm = rep["arm_hand_speed_m_s"]["all"]
+    assert 0.0 < arm["p10"] < arm["median"] < arm["p90"] < 0.5

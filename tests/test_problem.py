@@ -110,3 +110,27 @@ def test_paper_preset_mostly_brakes_along_x() -> None:
     mx, mz = (reach_metrics(cl.xi[b], cl.u[b], PAPER.dt) for b in range(2))
     assert 0.05 < mx.closure[3.0] < 0.09  # ≈ 7 % of an x distance in 3 s
     assert mz.closure[3.0] > 0.7
+
+
+def test_shipped_reach_weights_meet_the_reach_spec() -> None:
+    """The trained μ_0 of weights/reach_rh.npz (the daemon's default) in its own closed loop: a still target 0.30 m
+    away is within 1 cm by 2.5 s with ≤ 1 cm overshoot, and the hand ends still near it."""
+    from jamesd.planner import network
+    from jamesd.planner.exact import policy_closed_loop
+
+    path = network.DEFAULT_WEIGHTS
+    if not path.exists():
+        pytest.skip(f"{path} not trained yet")
+    net = network.load(path)
+    p = net.preset()
+    assert (p.alpha, p.beta, p.V, p.VN, p.U, p.N, p.dt) == (REACH.alpha, REACH.beta, REACH.V, REACH.VN, REACH.U,
+                                                          REACH.N, REACH.dt)
+    D = _directions()
+    xi0 = np.zeros((len(D), NX))
+    xi0[:, POS] = 0.30 * D
+    cl = policy_closed_loop(lambda x: net.mu(0, x), xi0, 200, p)
+    for b in range(len(D)):
+        m = reach_metrics(cl.xi[b], cl.u[b], p.dt)
+        assert m.time_within_s <= 2.5, (D[b], m)
+        assert m.overshoot_m <= 0.01, (D[b], m)
+        assert m.final_error_m <= 0.01, (D[b], m)
