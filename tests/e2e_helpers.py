@@ -50,6 +50,7 @@ class DaemonProc:
     def terminate(self) -> tuple[int, float]:
         """SIGTERM; returns (exit status, seconds until exit)."""
         t = time.monotonic()
+        self.sigterm_wall = time.time()  # the CAN log stamps sent frames with the wall clock
         self.proc.send_signal(signal.SIGTERM)
         rc = self.wait_exit(10.0)
         return rc, time.monotonic() - t

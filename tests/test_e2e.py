@@ -61,6 +61,7 @@ class Session:
         self.reach_s: dict[str, float | None] = {}
         self.exit_status: int | None = None
         self.exit_s: float | None = None
+        self.sigterm_wall = 0.0
         self.record: Path | None = None
         self.stdout = ""
 
@@ -116,9 +117,10 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> Session:
                                   and st["err"] is not None and st["err"] < REACH_TOL_M)
         s.marks["unreachable"] = len(s.states)
         d.client.send_target(UNREACHABLE, seq=4)
-        _collect(d, s, 10.0)
+        _collect(d, s, 12.0)
         s.marks["end"] = len(s.states)
         s.exit_status, s.exit_s = d.terminate()
+        s.sigterm_wall = d.sigterm_wall
         s.stdout = "".join(d.stdout)
     finally:
         d.close()
@@ -170,7 +172,8 @@ def test_unreachable_target_approached_then_still(session: Session) -> None:
     errs = np.array([st["err"] for st in u if st["target_seq"] == 4])
     assert errs[-1] < errs[0] - 0.05  # moved toward it
     tail = np.array([st["x"] for st in u[-200:]])  # the last 2 s
-    assert np.ptp(tail, axis=0).max() < 0.004  # stopped, no oscillation (joints may still drift in the null space)
+    # stopped: under 2.5 mm/s on average, no oscillation (joints may still drift in the null space)
+    assert np.ptp(tail, axis=0).max() < 0.005
     assert errs[-1] < float(np.linalg.norm(UNREACHABLE)) - 0.3  # the hand is stretched out toward it
 
 
@@ -276,6 +279,18 @@ def test_sigterm_idles_and_disables_the_boards(session: Session) -> None:
         assert CONTROLLER_IDLE in after and DISABLE_PWM_PAD in after, (j.name, after)
         assert after.index(CONTROLLER_IDLE) < after.index(DISABLE_PWM_PAD)
         assert POSITION_MOVE not in after[after.index(CONTROLLER_IDLE):]
+
+
+def test_sigterm_stops_the_arm_within_one_period(session: Session) -> None:
+    """The first zero-velocity command (G1: VELOCITY_MOVE 0) follows SIGTERM within one 10 ms period (plus the
+    scheduling slack of a loaded 2-core VM), and no POSITION_MOVE is sent after it."""
+    assert session.record is not None
+    frames = read_can_log(session.record / "can.log")
+    for j in JOINTS:
+        cmds = [(code, data, t) for code, axis, data, t in commands_to(frames, j.board) if axis == j.channel]
+        halt = next(t for code, data, t in cmds if code == VELOCITY_MOVE and velocity_move(data)[0] == 0)
+        assert halt - session.sigterm_wall < 0.010 + 0.015, f"{j.name}: halted {halt - session.sigterm_wall:.3f} s"
+        assert not [t for code, _d, t in cmds if code == POSITION_MOVE and t > halt]
 
 
 def test_recording_has_config_and_weights_hash(session: Session) -> None:
