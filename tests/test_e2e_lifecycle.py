@@ -165,3 +165,28 @@ def test_the_fig7_example_vision_publisher_drives_the_daemon() -> None:
         d.close()
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.count("within 1 cm after") == 2 and "never" not in r.stdout
+
+
+def test_zenoh_config_file_and_connect_like_a_router_deployment(tmp_path: Path) -> None:
+    """The daemon dials out (as to a zenohd router) from a Zenoh JSON5 file; this process listens."""
+    from jamesd.client import ArmClient
+
+    ep = endpoint(free_port())
+    zcfg = tmp_path / "zenoh.json5"
+    zcfg.write_text('{ mode: "peer", listen: { endpoints: [] }, connect: { endpoints: ["' + ep + '"] },\n'
+                    '  scouting: { multicast: { enabled: false } } }\n')
+    with ArmClient((), listen=(ep,)) as arm:
+        cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--zenoh-config", str(zcfg),
+               *weights_args(), "--duration", "4"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            st = arm.wait_state(lambda s: s["mode"] == "active", timeout=30.0)
+            assert st is not None
+            assert arm.wait_connected(5.0)
+            arm.send_target((0.2, -0.2, -0.2), seq=9)
+            st = arm.wait_state(lambda s: s["target_seq"] == 9, timeout=5.0)
+            assert st is not None and st["target"] == [0.2, -0.2, -0.2]
+            assert proc.wait(20.0) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
