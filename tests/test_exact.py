@@ -164,7 +164,8 @@ def test_certify_exact_policy_has_zero_gap_and_is_json() -> None:
     for part in ("fh", "rh"):
         for k in ("mean_rel_gap", "p95_rel_gap", "max_rel_gap", "min_rel_gap"):
             assert abs(cert[part][k]) < 1e-9, (part, k, cert[part][k])
-    assert cert["fh"]["solver"]["all_converged"]
+    assert cert["fh"]["solver"]["all_converged"] and cert["fh"]["solver"]["optimum_violations"] == 0
+    assert cert["rh"]["solver"]["unconverged_solves"] == 0 and cert["rh"]["solver"]["max_kkt_residual"] < 1e-8
 
 
 def test_certify_sees_a_suboptimal_policy() -> None:

@@ -378,6 +378,8 @@ class ClosedLoop:
         cost: closed-loop cost J_RH [B] (see the module docstring).
         solve_iterations: Newton iterations per step (max over the batch) [T], exact MPC only.
         solve_time_s: wall time of the whole run (s).
+        unconverged: solves that ended above the KKT tolerance (exact MPC only).
+        max_kkt_residual: largest KKT residual of any solve (exact MPC only).
     """
 
     xi: np.ndarray
@@ -385,6 +387,8 @@ class ClosedLoop:
     cost: np.ndarray
     solve_iterations: np.ndarray
     solve_time_s: float
+    unconverged: int = 0
+    max_kkt_residual: float = 0.0
 
 
 def policy_closed_loop(policy: Callable[[np.ndarray], np.ndarray], xi0: np.ndarray, steps: int,
@@ -418,17 +422,20 @@ def mpc_closed_loop(xi0: np.ndarray, steps: int, preset: Preset, solver: ExactSo
     xs[:, 0] = xi
     cost = np.zeros(B)
     plan: np.ndarray | None = None
+    unconverged, kkt = 0, 0.0
     with single_thread_blas():
         for t in range(steps):
             warm = None if plan is None else np.concatenate([plan[:, 1:], plan[:, -1:]], axis=1)
             sol = solver.solve(xi, warm)
             plan = sol.u
             iters[t] = int(sol.iterations.max())
+            unconverged += int((~sol.converged).sum())
+            kkt = max(kkt, float(sol.max_pgrad.max()))
             u = plan[:, 0]
             xi = step(xi, u, preset.dt)
             cost += running_cost(u, xi, preset)
             xs[:, t + 1], us[:, t] = xi, u
-    return ClosedLoop(xs, us, cost, iters, time.perf_counter() - t0)
+    return ClosedLoop(xs, us, cost, iters, time.perf_counter() - t0, unconverged, kkt)
 
 
 @dataclass
@@ -554,7 +561,9 @@ def certify(mu_stage: StagePolicy, preset: Preset, *, n_fh: int = 500, n_rh: int
     fh = {"n": int(n_fh), **_gap_stats(J_chain, sol.cost),
           "solver": {"method": "batched projected Newton per axis", "time_s": t_fh,
                      "iterations_max": int(sol.iterations.max()), "iterations_mean": float(sol.iterations.mean()),
-                     "max_kkt_residual": float(sol.max_pgrad.max()), "all_converged": bool(sol.converged.all())},
+                     "max_kkt_residual": float(sol.max_pgrad.max()), "all_converged": bool(sol.converged.all()),
+                     # a policy chain cannot beat the optimum: any such state means the exact solution is wrong
+                     "optimum_violations": int((J_chain < sol.cost * (1.0 - 1e-9)).sum())},
           "policy_time_s": t_chain}
 
     net = policy_closed_loop(lambda x: mu_stage(0, x), xi_rh, rh_steps, preset)
@@ -563,7 +572,8 @@ def certify(mu_stage: StagePolicy, preset: Preset, *, n_fh: int = 500, n_rh: int
           "cost_definition": "sum_{t<steps} [sum_j c(u_t^j) + xi_{t+1}^T diag(V) xi_{t+1}]",
           "solver": {"method": "exact MPC, warm-started projected Newton", "time_s": mpc.solve_time_s,
                      "solves": int(n_rh * rh_steps), "iterations_max": int(mpc.solve_iterations.max()),
-                     "iterations_median": float(np.median(mpc.solve_iterations))},
+                     "iterations_median": float(np.median(mpc.solve_iterations)),
+                     "unconverged_solves": int(mpc.unconverged), "max_kkt_residual": float(mpc.max_kkt_residual)},
           "final_position_error_m": {"policy_max": float(np.abs(net.xi[:, -1, POS]).max()),
                                      "exact_max": float(np.abs(mpc.xi[:, -1, POS]).max())}}
     return {"preset": preset.name, "seed": int(seed), "fh": fh, "rh": rh,
