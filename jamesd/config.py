@@ -219,12 +219,17 @@ class LoopConfig:
         realtime: try SCHED_FIFO, mlockall and gc.freeze after start-up (a warning when not permitted).
         rt_priority: SCHED_FIFO priority (1..99).
         status_interval_s: interval of the one-line status on the console (s); 0 disables it.
+        reference_band_deg: the joint reference sent to the boards (the integral of the safe command, base of
+            POSITION_MOVE) stays within this distance of the measured angle (deg); see docs/operation.md.
+        fault_linger_s: after a fault, the stopped daemon keeps publishing its state this long before exiting (s).
     """
 
     period_ms: float = 10.0
     realtime: bool = True
     rt_priority: int = 80
     status_interval_s: float = 1.0
+    reference_band_deg: float = 1.0
+    fault_linger_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -350,6 +355,12 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"loop.period_ms: must be within 5..20 ms, not {lp.period_ms}")
     if not 1 <= lp.rt_priority <= 99:
         raise ConfigError(f"loop.rt_priority: must be 1..99, not {lp.rt_priority}")
+    if lp.status_interval_s < 0:
+        raise ConfigError("loop.status_interval_s: must be >= 0 (0 disables the status line)")
+    if not 0.0 <= lp.reference_band_deg <= 10.0:
+        raise ConfigError(f"loop.reference_band_deg: must be within 0..10 deg, not {lp.reference_band_deg}")
+    if not 0.0 <= lp.fault_linger_s <= 10.0:
+        raise ConfigError(f"loop.fault_linger_s: must be within 0..10 s, not {lp.fault_linger_s}")
     cn = cfg.can
     if cn.command_mode not in ("auto", "position", "velocity"):
         raise ConfigError(f"can.command_mode: must be auto, position or velocity, not {cn.command_mode!r}")

@@ -56,15 +56,6 @@ EXIT_FAULT = 3
 AXIS_FAULT_BITS = ((0x01, "undervoltage"), (0x02, "overload"), (0x04, "external"), (0x08, "overcurrent"),
                    (0x10, "hall"), (0x20, "absolute-encoder"), (0x40, "encoder-drift"))
 CAN_BUS_OFF = 0x02
-
-REF_BAND_DEG = 1.0
-"""The joint reference sent to the boards stays within this distance (deg) of the measured angle.
-
-Position streaming sends POSITION_MOVE to ``q_ref + qdot·T_look``. Built on the measured q, the target would
-advance as fast as the arm already moves, and the firmware's re-planned minimum-jerk trajectories then ran the
-joints ≈1.5× faster than commanded (measured on the emulator); built on ``q_ref``, integrated from the safe
-command, it advances at exactly the commanded speed. The band bounds how far ``q_ref`` may lead or lag a joint
-that cannot follow (gravity, a hard stop)."""
 BOARD_OVER_TEMPERATURE = 0x02
 
 
@@ -94,7 +85,8 @@ class RunOptions:
         record_dir: write a recording there (see :mod:`jamesd.recorder`).
         status_out: where the once-a-second status line goes (None = nowhere).
         argv: the command line, for the recording.
-        fault_linger_s: after a fault, keep publishing the fault state this long before exiting (s).
+        fault_linger_s: after a fault, keep publishing the fault state this long before exiting (s); None =
+            ``loop.fault_linger_s``.
     """
 
     virtual: bool = False
@@ -104,7 +96,7 @@ class RunOptions:
     record_dir: Path | None = None
     status_out: TextIO | None = None
     argv: tuple[str, ...] = ()
-    fault_linger_s: float = 0.5
+    fault_linger_s: float | None = None
     virtual_channel: str = field(default_factory=lambda: f"jamesd-virtual-{os.getpid()}")
 
 
@@ -279,7 +271,7 @@ class Daemon:
         self._q_hold = np.array(fb.q, dtype=float)
         self._q_ref = self._q_hold.copy()
         self._dq = np.zeros_like(self._q_ref)
-        self._ref_band = math.radians(REF_BAND_DEG)
+        self._ref_band = math.radians(self.cfg.loop.reference_band_deg)
         if not np.all(np.isfinite(self._q_hold)):
             raise StartupError(f"non-finite joint angles after enabling the boards: {fb.q}")
         x, _ = self.kin.fk_jac(self._q_hold)
@@ -398,7 +390,8 @@ class Daemon:
             clock.end_tick()
             if self.mode == Mode.FAULT:
                 if fault_deadline is None:
-                    fault_deadline = clock.time_s() + self.opts.fault_linger_s
+                    linger = self.opts.fault_linger_s
+                    fault_deadline = clock.time_s() + (cfg.loop.fault_linger_s if linger is None else linger)
                 elif clock.time_s() >= fault_deadline or self._stop_reason is not None:
                     return
             elif self._stop_reason is not None:
