@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from jamesd import __version__
-from jamesd.config import Config, ConfigError, load, validate
+from jamesd.config import Config, ConfigError, LoopConfig, ZenohConfig, load, validate
 from jamesd.recorder import config_to_toml
 
 EXIT_USAGE = 2
@@ -44,12 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", metavar="FILE", help="TOML configuration (unknown or invalid keys are rejected)")
     ap.add_argument("--print-config", action="store_true",
                     help="print the resolved configuration as TOML and exit")
-    ap.add_argument("--period-ms", type=float, metavar="MS", help="control period, 5..20 ms (default 10)")
+    ap.add_argument("--period-ms", type=float, metavar="MS",
+                    help=f"control period, 5..20 ms (default {LoopConfig().period_ms:g})")
     ap.add_argument("--weights", metavar="FILE", help="planner weights (.npz; default: the packaged reach_rh.npz)")
     ap.add_argument("--duration", type=float, metavar="S", help="stop cleanly after S seconds")
     ap.add_argument("--record", metavar="DIR", help="record the CAN log, the state stream, config and weights hash")
     ap.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
-                    help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+                    help=f"Zenoh endpoint to listen on (repeatable; default {', '.join(ZenohConfig().listen)})")
     ap.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to, e.g. a router (repeatable)")
     ap.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file (routers, TLS, ACL)")
