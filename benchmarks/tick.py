@@ -1,0 +1,105 @@
+"""Compute time of one jamesd tick, by phase: the daemon's own tick on the emulated arm, emulator cost excluded.
+
+    python benchmarks/tick.py                     # 20000 ticks at 10 ms, G1 position streaming
+    python benchmarks/tick.py --ticks 3000 --period-ms 5 --firmware g2
+
+What runs is :class:`jamesd.daemon.Daemon` as ``jamesd --virtual`` builds it — its configure/activate, its loop and
+``_tick``, its LoopStats phase marks — with the loop's sleep replaced by a co-simulation step (benchmarks/rig.py):
+between ticks the emulator runs up to the next deadline and the target schedule (a new reachable target every
+2 s) is offered to the daemon's target subscriber. The emulator's cost therefore falls between ticks, as the
+real boards' does on the robot; every microsecond of the tick is the daemon's code. The arm follows a target on
+every measured tick (planner, CLIK and safety run each time).
+
+Phases (µs per tick, median / p99 / p99.9 / max):
+
+* decode — the daemon's ``read`` phase: drain and decode every CAN frame (driver.poll), poll the Zenoh target and
+  command subscribers;
+* kinematics — ``ArmKinematics.fk_jac`` (Pinocchio FK + Jacobian), timed by a wrapper around the daemon's object;
+* planner — ``ReferencePlanner.step`` (one forward pass of μ0 every planner step, ZOH integration), wrapped too;
+* checks — the rest of the daemon's ``plan`` phase: feedback watchdogs and finiteness checks;
+* CLIK+safety — the ``clik`` phase (``CLIK.step`` + ``SafetyLayer.apply``);
+* encode — the ``write`` phase: protocol encode and bus send of the joint commands, q_ref update, state fill;
+* publish — the ``publish`` phase: state message pack and Zenoh publish;
+* total — the sum of the daemon's five phases;
+* of which bus I/O — the time inside the CAN bus object's recv/send calls (in decode and encode). On python-can's
+  ``virtual`` bus every send deep-copies the frame per receiver and every recv goes through a ``queue.Queue``;
+  a SocketCAN bus costs one system call per frame instead.
+
+By default the run uses the daemon's real-time setup (``loop.realtime``: SCHED_FIFO, mlockall, gc.freeze), as
+the daemon does after start-up; ``--no-rt`` measures without it.
+
+Goal: total ≤ 150 µs median and ≤ 1 ms p99.9 on the 2-core VM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import format_table, machine_info, machine_line, stats_us, write_json
+from rig import SimulatedRun, bench_config
+
+GOAL_MEDIAN_US = 150.0
+GOAL_P999_US = 1000.0
+ROWS = ("decode", "kinematics", "planner", "checks", "CLIK+safety", "encode", "publish", "total",
+        "of which bus I/O")
+
+
+def measure(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool) -> dict[str, dict[str, float]]:
+    """Run the daemon for ``ticks`` ticks in simulated time; per-phase statistics (µs)."""
+    run = SimulatedRun(bench_config(period_ms, realtime=rt), firmware=firmware, ticks=ticks + warmup,
+                       warmup_ticks=warmup, sniff=False).run()
+    s = run.phase_samples()
+    samples = {
+        "decode": s["read"], "kinematics": s["kinematics"], "planner": s["planner"],
+        "checks": np.maximum(s["plan"] - s["kinematics"] - s["planner"], 0.0),
+        "CLIK+safety": s["clik"], "encode": s["write"], "publish": s["publish"], "total": s["total"],
+        "of which bus I/O": s["bus_io"],
+    }
+    out = {name: stats_us(samples[name]) for name in ROWS}
+    out["_run"] = {"overruns": run.stats.overruns, "skipped": run.stats.skipped,
+                   "planner_steps": run.daemon.planner.planner_steps, "saturated_ticks": run.daemon.safety.n_saturated,
+                   "driver_mode": run.daemon.driver.mode}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run, print the table, write the JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=20000, help="measured ticks (default 20000)")
+    ap.add_argument("--warmup", type=int, default=200, help="ticks excluded at the start (default 200)")
+    ap.add_argument("--period-ms", type=float, default=10.0, help="loop period, ms (default 10)")
+    ap.add_argument("--firmware", choices=("g1", "g2"), default="g1", help="emulated boards (default g1)")
+    ap.add_argument("--no-rt", action="store_true", help="without the daemon's real-time setup")
+    ap.add_argument("--json", metavar="PATH", help="result file (default benchmarks/results/tick.json)")
+    args = ap.parse_args(argv)
+    if args.ticks < 1:
+        ap.error("--ticks must be >= 1")
+    machine = machine_info()
+    res = measure(args.ticks, args.period_ms, args.firmware, args.warmup, not args.no_rt)
+    info = res["_run"]
+    print(f"jamesd tick compute time by phase (µs), {args.ticks} ticks at {args.period_ms:g} ms, "
+          f"{args.firmware.upper()} boards in {info['driver_mode']} mode, emulator excluded, "
+          f"{'without' if args.no_rt else 'with'} the RT setup")
+    rows = [(name, res[name]["median"], res[name]["p99"], res[name]["p99.9"], res[name]["max"]) for name in ROWS]
+    print(format_table(("phase", "median", "p99", "p99.9", "max"), rows))
+    tot = res["total"]
+    ok = tot["median"] <= GOAL_MEDIAN_US and tot["p99.9"] <= GOAL_P999_US
+    print(f"goal (total median ≤ {GOAL_MEDIAN_US:g} µs, p99.9 ≤ {GOAL_P999_US:g} µs): "
+          f"{'met' if ok else 'NOT met'}; planner steps {info['planner_steps']}, saturated ticks "
+          f"{info['saturated_ticks']}, overruns {info['overruns']}")
+    print(machine_line(machine))
+    path = write_json("tick", {"ticks": args.ticks, "period_ms": args.period_ms, "firmware": args.firmware,
+                               "realtime": not args.no_rt,
+                               "phases_us": {k: v for k, v in res.items() if k != "_run"}, "run": info},
+                      args.json, machine)
+    print(f"results: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
