@@ -234,7 +234,7 @@ def test_jamesd_train_ctrl_c_checkpoint_snapshot_and_resume(tmp_path: Path) -> N
     ckpt = tmp_path / "ck.npz"
     out = tmp_path / "w.npz"
     cmd = [sys.executable, "-m", "jamesd.planner.train_cli", "--preset", "paper", "--set", "N=3", "--set", "nu=3",
-           "--samples", "2e5", "--batch", "10", "--workers", "2", "--sync-every", "5", "--checkpoint", str(ckpt),
+           "--samples", "4e4", "--batch", "10", "--workers", "2", "--sync-every", "50", "--checkpoint", str(ckpt),
            "--no-certify", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stderr is not None
@@ -246,7 +246,7 @@ def test_jamesd_train_ctrl_c_checkpoint_snapshot_and_resume(tmp_path: Path) -> N
     assert "interrupted" in err and ckpt.exists() and not out.exists()
     with np.load(ckpt) as z:
         done = int(z["step"])
-    assert 0 < done < 10_000
+    assert 0 < done < 2_000
     snap = subprocess.run([*cmd, "--snapshot"], capture_output=True, text=True, timeout=120)
     assert snap.returncode == 0, snap.stderr
     partial = network.load(out)
@@ -254,4 +254,4 @@ def test_jamesd_train_ctrl_c_checkpoint_snapshot_and_resume(tmp_path: Path) -> N
     resumed = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     net = network.load(out)
-    assert net.meta["samples"] == 200_000 and net.meta["certificate"] is None and net.meta["completed"] is True
+    assert net.meta["samples"] == 40_000 and net.meta["certificate"] is None and net.meta["completed"] is True
