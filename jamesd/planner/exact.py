@@ -6,10 +6,13 @@ double integrator with its own two state errors and its own control column, and 
 one FH problem from ξ0 is three independent problems of N controls each, and a batch of B initial states is 3·B
 independent problems, solved together:
 
-* :class:`ExactSolver` — batched projected Newton (Bertsekas 1982) on the N controls of each axis problem, with an
-  Armijo search along the projection arc; the gradient is the adjoint (backward) recursion written as
-  ``Hᵀ(2Wξ)``, the Hessian ``2HᵀWH + diag c''(u)``. It converges to machine precision in a few iterations and is
-  warm-startable (exact MPC passes the shifted previous plan).
+* :class:`ExactSolver` — batched projected Newton (Bertsekas 1982) on the N controls of each axis problem: the
+  gradient is the adjoint (backward) recursion written as ``Hᵀ(2Wξ)``, the Hessian ``2HᵀWH + diag c''(u)``;
+  ε-active bound variables (and bound variables the Newton step would push outward) are fixed, the step is
+  searched along the projection arc (Armijo) and compared with the active-set step truncated at the first bound,
+  and a small adaptive Levenberg term keeps near-singular Hessians (``reach``: terminal weights dominate) in check.
+  It stops at a KKT residual ``‖u − P(u − ∇J)‖∞ ≤ 1e-9``: ≈ 15 iterations from a cold start on ``paper``, ≈ 24 on
+  ``reach``, 2–8 per state when warm-started (exact MPC passes the shifted previous plan).
 * :func:`solve_lbfgsb` — the same problem for one state with scipy's L-BFGS-B over the N×3 controls and the
   paper's backward recursion for the gradient: a general-purpose reference (and the "generic solver" timing of
   the benchmark).
