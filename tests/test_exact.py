@@ -166,6 +166,7 @@ def test_certify_exact_policy_has_zero_gap_and_is_json() -> None:
             assert abs(cert[part][k]) < 1e-9, (part, k, cert[part][k])
     assert cert["fh"]["solver"]["all_converged"] and cert["fh"]["solver"]["optimum_violations"] == 0
     assert cert["rh"]["solver"]["unconverged_solves"] == 0 and cert["rh"]["solver"]["max_kkt_residual"] < 1e-8
+    assert cert["rh"]["path_deviation_m"]["max"] < 1e-9
 
 
 def test_certify_sees_a_suboptimal_policy() -> None:
@@ -174,6 +175,7 @@ def test_certify_sees_a_suboptimal_policy() -> None:
     assert cert["fh"]["min_rel_gap"] > 0  # every state is worse than the optimum
     assert cert["fh"]["mean_rel_gap"] > 1e-3
     assert cert["rh"]["mean_rel_gap"] > 1e-3
+    assert cert["rh"]["path_deviation_m"]["mean"] > 1e-3
     # a different seed draws different held-out states
     other = certify(exact, TINY, n_fh=5, n_rh=2, rh_steps=5, seed=2)
     assert other["fh"]["mean_cost_exact"] != cert["fh"]["mean_cost_exact"]

@@ -519,6 +519,10 @@ def _gap_stats(J_net: np.ndarray, J_ref: np.ndarray) -> dict:
     }
 
 
+def _spread(x: np.ndarray) -> dict:
+    return {"mean": float(x.mean()), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
+
+
 def fh_chain(mu_stage: StagePolicy, xi0: np.ndarray, preset: Preset) -> tuple[np.ndarray, np.ndarray]:
     """Unroll the stage policies μ_0..μ_{N−1} from xi0 [B, 6]: returns (FH cost [B], controls [B, N, 3])."""
     xi = np.atleast_2d(np.asarray(xi0, dtype=float))
@@ -578,6 +582,8 @@ def certify(mu_stage: StagePolicy, preset: Preset, *, n_fh: int = 500, n_rh: int
                      "iterations_median": float(np.median(mpc.solve_iterations)),
                      "unconverged_solves": int(mpc.unconverged), "max_kkt_residual": float(mpc.max_kkt_residual)},
           "final_position_error_m": {"policy_max": float(np.abs(net.xi[:, -1, POS]).max()),
-                                     "exact_max": float(np.abs(mpc.xi[:, -1, POS]).max())}}
+                                     "exact_max": float(np.abs(mpc.xi[:, -1, POS]).max())},
+          # how far the policy's hand path strays from exact MPC's: max over the run of ‖p_policy(t) − p_mpc(t)‖
+          "path_deviation_m": _spread(np.linalg.norm(net.xi[:, :, POS] - mpc.xi[:, :, POS], axis=2).max(axis=1))}
     return {"preset": preset.name, "seed": int(seed), "fh": fh, "rh": rh,
             "time_s": time.perf_counter() - t_start}
