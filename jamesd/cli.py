@@ -28,7 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``jamesd``."""
     ap = argparse.ArgumentParser(
         prog="jamesd", description="Real-time control daemon for the left arm of IIT's humanoid robot James.",
-        epilog="Exit status: 0 clean stop, 1 start-up error, 2 usage/configuration error, 3 stopped on a fault.")
+        epilog="Exit status: 0 clean stop, 1 start-up error, 2 usage/configuration error, 3 stopped on a fault. "
+               "`jamesd plot DIR [--out OUTDIR]` draws the paper's Fig. 7-9 from a --record directory.")
     hw = ap.add_mutually_exclusive_group()
     hw.add_argument("--can", metavar="IFACE", help="SocketCAN interface (e.g. can0) at 1 Mbit/s")
     hw.add_argument("--can-interface", metavar="NAME",
@@ -96,6 +97,10 @@ def resolve_config(args: argparse.Namespace) -> Config:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``jamesd`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["plot"]:  # `jamesd plot DIR`: the figures of a recording (jamesd.plot)
+        from jamesd.plot import main as plot_main
+
+        return plot_main(argv[1:])
     ap = build_parser()
     args = ap.parse_args(argv)
     if args.can_channel is not None and (args.can or args.virtual):
