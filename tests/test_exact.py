@@ -197,3 +197,10 @@ def test_benchmark_reach_and_arm_sections(tmp_path) -> None:
     assert all(r["time_within_1cm_s"] <= 2.5 for r in rep["reach"]["reach"].values())
     arm = rep["arm_hand_speed_m_s"]["all"]
     assert 0.0 < arm["p10"] < arm["median"] < arm["p90"] < 0.5
+
+
+def test_certify_rejects_a_broken_policy() -> None:
+    with pytest.raises(ValueError, match="non-finite controls at stage 0"):
+        certify(lambda i, xi: np.full((len(xi), NU), np.nan), TINY, n_fh=3, n_rh=2, rh_steps=3)
+    with pytest.raises(ValueError, match="expected"):
+        certify(lambda i, xi: np.zeros((len(xi), 2)), TINY, n_fh=3, n_rh=2, rh_steps=3)

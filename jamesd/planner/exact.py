@@ -405,7 +405,7 @@ def policy_closed_loop(policy: Callable[[np.ndarray], np.ndarray], xi0: np.ndarr
     xs[:, 0] = xi
     cost = np.zeros(B)
     for t in range(steps):
-        u = np.asarray(policy(xi), dtype=float).reshape(B, NU)
+        u = _checked(policy(xi), B, f"step {t}")
         xi = step(xi, u, preset.dt)
         cost += running_cost(u, xi, preset)
         xs[:, t + 1], us[:, t] = xi, u
@@ -519,6 +519,17 @@ def _gap_stats(J_net: np.ndarray, J_ref: np.ndarray) -> dict:
     }
 
 
+def _checked(u: object, B: int, where: str) -> np.ndarray:
+    """A policy's output as [B, 3] floats; ValueError naming ``where`` if it has another size or is not finite."""
+    arr = np.asarray(u, dtype=float)
+    if arr.size != B * NU:
+        raise ValueError(f"policy output at {where} has shape {arr.shape}, expected [{B}, {NU}]")
+    arr = arr.reshape(B, NU)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"policy returned non-finite controls at {where}")
+    return arr
+
+
 def _spread(x: np.ndarray) -> dict:
     return {"mean": float(x.mean()), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
 
@@ -531,7 +542,7 @@ def fh_chain(mu_stage: StagePolicy, xi0: np.ndarray, preset: Preset) -> tuple[np
     us = np.empty((B, preset.N, NU))
     J = np.zeros(B)
     for i in range(preset.N):
-        u = np.asarray(mu_stage(i, xi), dtype=float).reshape(B, NU)
+        u = _checked(mu_stage(i, xi), B, f"stage {i}")
         xi = step(xi, u, preset.dt)
         J += control_cost(u, preset.alpha, preset.beta) + (W[i] * xi * xi).sum(axis=1)
         us[:, i] = u
