@@ -56,8 +56,8 @@ def _t0(rec: Recording) -> float:
     return float(rec.t[valid[0]]) if valid.size else float(rec.t[0])
 
 
-def fig7_path(rec: Recording, path: Path) -> Path:
-    """Fig. 7: the hand's 3-D path and the targets."""
+def fig7(rec: Recording) -> Any:
+    """Fig. 7: the hand's 3-D path and the targets (a matplotlib Figure)."""
     Figure = _figure_class()
     fig = Figure(figsize=(7.5, 6.5), dpi=110)
     ax = fig.add_subplot(projection="3d")
@@ -89,16 +89,15 @@ def fig7_path(rec: Recording, path: Path) -> Path:
     ax.set_zlabel("z [m]")
     ax.legend(loc="upper left", fontsize=9)
     ax.set_title("Fig. 7 — hand path reaching a target that jumps\n" + _title(rec), fontsize=11)
-    fig.savefig(path)
-    return path
+    return fig
 
 
 def _target_steps(rec: Recording) -> np.ndarray:
     return np.where(np.all(np.isfinite(rec.target), axis=1)[:, None], rec.target, np.nan)
 
 
-def fig8_cartesian(rec: Recording, path: Path) -> Path:
-    """Fig. 8: Cartesian positions and velocities over time, reference and measured."""
+def fig8(rec: Recording) -> Any:
+    """Fig. 8: Cartesian positions and velocities over time, reference and measured (a matplotlib Figure)."""
     Figure = _figure_class()
     fig = Figure(figsize=(12, 8), dpi=110, layout="constrained")
     axes = fig.subplots(3, 2, sharex=True)
@@ -125,12 +124,11 @@ def fig8_cartesian(rec: Recording, path: Path) -> Path:
     for a in axes[-1]:
         a.set_xlabel("time since the first target [s]")
     fig.suptitle("Fig. 8 — Cartesian positions and velocities of the hand — " + _title(rec), fontsize=12)
-    fig.savefig(path)
-    return path
+    return fig
 
 
-def fig9_joints(rec: Recording, path: Path) -> Path:
-    """Fig. 9: joint positions (with the limits) and velocities (with the ±saturation)."""
+def fig9(rec: Recording) -> Any:
+    """Fig. 9: joint positions (with the limits) and velocities (with the ±saturation) (a matplotlib Figure)."""
     Figure = _figure_class()
     fig = Figure(figsize=(12, 9), dpi=110, layout="constrained")
     axes = fig.subplots(4, 2, sharex=True)
@@ -165,8 +163,7 @@ def fig9_joints(rec: Recording, path: Path) -> Path:
     for a in axes[-1]:
         a.set_xlabel("time since the first target [s]")
     fig.suptitle("Fig. 9 — joint positions and velocities — " + _title(rec), fontsize=12)
-    fig.savefig(path)
-    return path
+    return fig
 
 
 def plot_recording(directory: str | Path, out_dir: str | Path | None = None) -> list[Path]:
@@ -181,8 +178,11 @@ def plot_recording(directory: str | Path, out_dir: str | Path | None = None) -> 
         raise PlotError(f"{directory}: no tick in which the daemon was active (nothing to plot)")
     out = Path(out_dir) if out_dir is not None else Path(directory) / "plots"
     out.mkdir(parents=True, exist_ok=True)
-    return [fig7_path(rec, out / FIGURES[0]), fig8_cartesian(rec, out / FIGURES[1]),
-            fig9_joints(rec, out / FIGURES[2])]
+    paths = []
+    for make, name in zip((fig7, fig8, fig9), FIGURES, strict=True):
+        make(rec).savefig(out / name)
+        paths.append(out / name)
+    return paths
 
 
 def build_parser() -> argparse.ArgumentParser:
