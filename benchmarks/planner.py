@@ -142,15 +142,15 @@ def print_responses(title: str, res: dict) -> None:
 
 
 def reach_section(quick: bool) -> dict:
-    names = list(DIRECTIONS)
     out: dict[str, Any] = {}
     for name in ("paper", "reach"):
+        names = {"paper": ["x", "z"], "reach": ["x", "xyz"]}[name] if quick else list(DIRECTIONS)
         res = step_responses(PRESETS[name], 0.30, 3.0, names)
         print_responses(f"exact MPC, preset {name}: still target 0.30 m away (closure of the distance, "
                         "time to stay within 1 cm, overshoot, peak hand speed)", res)
         out[name] = res
     sweep = {}
-    for d in ((0.1, 0.3, 0.6) if quick else (0.05, 0.1, 0.2, 0.3, 0.45, 0.6)):
+    for d in ((0.6,) if quick else (0.05, 0.1, 0.2, 0.3, 0.45, 0.6)):
         sweep[f"{d:g}"] = step_responses(PRESETS["reach"], d, 4.0, ["x", "xyz"])
     print("\nexact MPC, preset reach: distance sweep (x | xyz)")
     print(f"  {'dist':>6} {'≤1 cm at':>17} {'overshoot mm':>14} {'peak speed m/s':>16}")
@@ -286,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         report["reach"] = reach_section(args.quick)
 
     if "arm" in sections:
-        report["arm_hand_speed_m_s"] = arm_speed_section(60 if args.quick else 300)
+        report["arm_hand_speed_m_s"] = arm_speed_section(10 if args.quick else 300)
 
     args.json.write_text(json.dumps(report, indent=1, default=float))
     print(f"\nwrote {args.json}")
