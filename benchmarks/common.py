@@ -42,8 +42,21 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def calibration_us(repeats: int = 200) -> float:
+    """Median time (µs) of a 100-iteration pure-Python loop: this machine's speed and present load in one number
+    (the same loop as benchmarks/clik_safety.py's calibration row)."""
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        s = 0.0
+        for k in range(100):
+            s += k * 0.5
+        samples.append((time.perf_counter() - t0) * 1e6)
+    return float(np.median(samples))
+
+
 def machine_info() -> dict[str, Any]:
-    """Facts about this machine and its present load (load average over 1, 5, 15 min)."""
+    """Facts about this machine and its present load (load average over 1, 5, 15 min, calibration loop)."""
     return {
         "cpu": cpu_model(),
         "cores": os.cpu_count(),
@@ -51,6 +64,7 @@ def machine_info() -> dict[str, Any]:
         "implementation": sys.implementation.name,
         "kernel": platform.release(),
         "loadavg": [round(v, 2) for v in os.getloadavg()],
+        "calibration_us": round(calibration_us(), 2),
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
@@ -90,4 +104,5 @@ def machine_line(machine: dict[str, Any]) -> str:
     """One line naming the machine and its load, printed under each table."""
     la = machine.get("loadavg", [])
     return (f"machine: {machine.get('cpu')}, {machine.get('cores')} cores, Python {machine.get('python')}, "
-            f"load average {' '.join(f'{v:.2f}' for v in la)} at start")
+            f"load average {' '.join(f'{v:.2f}' for v in la)} at start, 100-iteration Python loop "
+            f"{machine.get('calibration_us', float('nan')):.2f} µs")

@@ -147,17 +147,36 @@ class SimulatedRun:
         self._sleeps = 0
         self._sim_ns: int | None = None
         self._seq = 0
+        self._fifo: os.sched_param | None = None
         self.exit_status: int | None = None
 
     # the RateClock's sleeper interface ------------------------------------------------------------------------
     absolute = True
 
     def sleep_until(self, deadline_ns: int) -> None:
-        """Co-simulate up to ``deadline_ns`` (emulator, targets, sniffer), then move the loop's clock there."""
-        d = self.daemon
+        """Co-simulate up to ``deadline_ns`` (emulator, targets, sniffer), then move the loop's clock there.
+
+        When the daemon switched itself to SCHED_FIFO, the co-simulation step runs as SCHED_OTHER: the emulated
+        boards are not part of the daemon's real-time budget, and a FIFO process that never sleeps is throttled
+        by the kernel (``sched_rt_runtime_us``: 50 ms stalls every second), which the real daemon never is.
+        """
         if self._sim_ns is None:  # first deadline: the daemon is active, instrument it once
             self._first_sleep()
             self._sim_ns = deadline_ns - round(self.period_s * 1e9)
+            if os.sched_getscheduler(0) == os.SCHED_FIFO:
+                self._fifo = os.sched_getparam(0)
+        if self._fifo is not None:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        try:
+            self._cosimulate(deadline_ns)
+        finally:
+            if self._fifo is not None:
+                os.sched_setscheduler(0, os.SCHED_FIFO, self._fifo)
+        self._clock.sim_ns = deadline_ns
+        self._clock.offset = deadline_ns - time.monotonic_ns()
+
+    def _cosimulate(self, deadline_ns: int) -> None:
+        d = self.daemon
         measured = self._sleeps >= self.warmup_ticks
         sim_now_s = (deadline_ns - d.clock.t0_ns) * 1e-9
         k = int(sim_now_s // self.hold_s) % len(self.targets)
@@ -170,8 +189,6 @@ class SimulatedRun:
         self._count_frames(measured, dt_s)
         self._sim_ns = deadline_ns
         self._sleeps += 1
-        self._clock.sim_ns = deadline_ns
-        self._clock.offset = deadline_ns - time.monotonic_ns()
 
     # ----------------------------------------------------------------------------------------------------------
     def _first_sleep(self) -> None:
@@ -193,9 +210,9 @@ class SimulatedRun:
         stats = self.stats
         cap = len(out)
 
-        def timed(*args: Any) -> Any:
+        def timed(*args: Any, **kwargs: Any) -> Any:
             t0 = clock()
-            r = fn(*args)
+            r = fn(*args, **kwargs)
             i = stats.count
             if i < cap:
                 if accumulate:
