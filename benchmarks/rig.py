@@ -143,7 +143,8 @@ class SimulatedRun:
         self.bus = BusCount()
         self.kin_us = np.zeros(ticks + 8)
         self.plan_us = np.zeros(ticks + 8)
-        self.bus_io_us = np.zeros(ticks + 8)
+        self.bus_rx_us = np.zeros(ticks + 8)
+        self.bus_tx_us = np.zeros(ticks + 8)
         self._sleeps = 0
         self._sim_ns: int | None = None
         self._seq = 0
@@ -201,8 +202,8 @@ class SimulatedRun:
             d.kin.fk_jac = self._timed(d.kin.fk_jac, self.kin_us)
             d.planner.step = self._timed(d.planner.step, self.plan_us)
             cb = d.driver.bus
-            cb.recv = self._timed(cb.recv, self.bus_io_us, accumulate=True)
-            cb.send = self._timed(cb.send, self.bus_io_us, accumulate=True)
+            cb.recv = self._timed(cb.recv, self.bus_rx_us, accumulate=True)
+            cb.send = self._timed(cb.send, self.bus_tx_us, accumulate=True)
 
     def _timed(self, fn: Callable[..., Any], out: np.ndarray, accumulate: bool = False) -> Callable[..., Any]:
         """``fn`` wrapped to store (or add up) its call time in ``out[tick]`` (µs)."""
@@ -267,5 +268,6 @@ class SimulatedRun:
         if self.instrument:
             out["kinematics"] = self.kin_us[w:n].copy()
             out["planner"] = self.plan_us[w:n].copy()
-            out["bus_io"] = self.bus_io_us[w:n].copy()
+            out["bus_recv"] = self.bus_rx_us[w:n].copy()
+            out["bus_send"] = self.bus_tx_us[w:n].copy()
         return out

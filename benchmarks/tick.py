@@ -21,7 +21,8 @@ Phases (µs per tick, median / p99 / p99.9 / max):
 * encode — the ``write`` phase: protocol encode and bus send of the joint commands, q_ref update, state fill;
 * publish — the ``publish`` phase: state message pack and Zenoh publish;
 * total — the sum of the daemon's five phases;
-* of which bus I/O — the time inside the CAN bus object's recv/send calls (in decode and encode). On python-can's
+* of which bus recv / bus send — the time inside the CAN bus object's recv calls (part of decode) and send calls
+  (part of encode). On python-can's
   ``virtual`` bus every send deep-copies the frame per receiver and every recv goes through a ``queue.Queue``;
   a SocketCAN bus costs one system call per frame instead.
 
@@ -46,7 +47,7 @@ from rig import SimulatedRun, bench_config
 GOAL_MEDIAN_US = 150.0
 GOAL_P999_US = 1000.0
 ROWS = ("decode", "kinematics", "planner", "checks", "CLIK+safety", "encode", "publish", "total",
-        "of which bus I/O")
+        "of which bus recv", "of which bus send")
 
 
 def measure(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool) -> dict[str, dict[str, float]]:
@@ -58,7 +59,7 @@ def measure(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool) 
         "decode": s["read"], "kinematics": s["kinematics"], "planner": s["planner"],
         "checks": np.maximum(s["plan"] - s["kinematics"] - s["planner"], 0.0),
         "CLIK+safety": s["clik"], "encode": s["write"], "publish": s["publish"], "total": s["total"],
-        "of which bus I/O": s["bus_io"],
+        "of which bus recv": s["bus_recv"], "of which bus send": s["bus_send"],
     }
     out = {name: stats_us(samples[name]) for name in ROWS}
     out["_run"] = {"overruns": run.stats.overruns, "skipped": run.stats.skipped,
