@@ -291,6 +291,7 @@ class Daemon:
                     self.activate()
             except StartupError as exc:
                 log.error("start-up failed: %s", exc)
+                self.request_stop("start-up failed")
                 self.exit_status = EXIT_STARTUP
                 return self.exit_status
             if self._stop_reason is None:
@@ -603,7 +604,8 @@ def run(cfg: Config, opts: RunOptions) -> int:
     d = Daemon(cfg, opts)
     status = d.run()
     summary = d.loop_summary()
-    log.info("loop: %d ticks, %d overruns, %d periods skipped, max lateness %.0f us", summary["ticks"],
-             summary["overruns"], summary["skipped"], summary["max_late_us"])
+    if summary["ticks"]:
+        log.info("loop: %d ticks, %d overruns, %d periods skipped, max lateness %.0f us", summary["ticks"],
+                 summary["overruns"], summary["skipped"], summary["max_late_us"])
     return status
 
