@@ -523,7 +523,7 @@ class Daemon:
             self.request_stop("stop command")
         elif cmd == "hold" and not self._held:
             self._held = True
-            self._q_hold = np.array(self.driver.feedback.q, dtype=float)
+            self._q_hold = self._q_ref.copy()  # where the boards are already heading: no step back
             self._x_hold = np.array(self.kin.fk(self._q_hold), dtype=float)
             log.info("hold: operator command")
         elif cmd == "resume" and self._held:
