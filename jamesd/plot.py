@@ -166,23 +166,31 @@ def fig9(rec: Recording) -> Any:
     return fig
 
 
-def plot_recording(directory: str | Path, out_dir: str | Path | None = None) -> list[Path]:
-    """Write Fig. 7, 8 and 9 of a recording as PNGs into ``out_dir`` (default ``DIR/plots``); their paths.
+def write_figures(rec: Recording, out_dir: str | Path) -> list[Path]:
+    """Write Fig. 7, 8 and 9 of a loaded recording as PNGs into ``out_dir``; their paths.
 
-    Raises :class:`PlotError` without matplotlib or when the recording has no active tick, and
-    :class:`jamesd.analysis.RecordingError` when the directory is not a readable recording.
+    Raises :class:`PlotError` without matplotlib or when the recording has no active tick.
     """
     _figure_class()
-    rec = load_recording(directory)
     if not rec.active.any():
-        raise PlotError(f"{directory}: no tick in which the daemon was active (nothing to plot)")
-    out = Path(out_dir) if out_dir is not None else Path(directory) / "plots"
+        raise PlotError(f"{rec.directory}: no tick in which the daemon was active (nothing to plot)")
+    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for make, name in zip((fig7, fig8, fig9), FIGURES, strict=True):
         make(rec).savefig(out / name)
         paths.append(out / name)
     return paths
+
+
+def plot_recording(directory: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """Write Fig. 7, 8 and 9 of the recording in ``directory`` into ``out_dir`` (default ``DIR/plots``).
+
+    Raises :class:`PlotError` (no matplotlib, no active tick) and :class:`jamesd.analysis.RecordingError` (not a
+    readable recording).
+    """
+    _figure_class()
+    return write_figures(load_recording(directory), Path(out_dir) if out_dir is not None else Path(directory) / "plots")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -199,12 +207,14 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``jamesd plot``: 0 when the three PNGs were written, 1 when they could not be."""
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        paths = plot_recording(args.directory, args.out)
+        _figure_class()
+        rec = load_recording(args.directory)
+        paths = write_figures(rec, args.out if args.out is not None else Path(args.directory) / "plots")
     except (PlotError, RecordingError) as exc:
         print(f"jamesd plot: {exc}", file=sys.stderr)
         return 1
     if not args.quiet:
-        print(format_summary(summary(load_recording(args.directory))))
+        print(format_summary(summary(rec)))
     for p in paths:
         print(f"wrote {p}")
     return 0
