@@ -255,3 +255,16 @@ def test_jamesd_train_ctrl_c_checkpoint_snapshot_and_resume(tmp_path: Path) -> N
     assert resumed.returncode == 0, resumed.stderr
     net = network.load(out)
     assert net.meta["samples"] == 40_000 and net.meta["certificate"] is None and net.meta["completed"] is True
+
+
+def test_jamesd_train_init_continues_from_a_weights_file(tmp_path: Path) -> None:
+    first, second = tmp_path / "a.npz", tmp_path / "b.npz"
+    base = ["--preset", "paper", "--set", "N=8", "--set", "nu=6", "--batch", "20", "--workers", "1", "--seed", "2",
+            "--no-certify", "--quiet"]
+    assert train_cli.main([*base, "--samples", "6000", "--lr", "3e-3", "--out", str(first)]) == 0
+    assert train_cli.main([*base, "--samples", "4000", "--lr", "3e-4", "--init", str(first), "--out", str(second)]) == 0
+    a, b = network.load(first), network.load(second)
+    assert b.meta["samples"] == 10_000 and b.meta["samples_this_run"] == 4000 and b.meta["init"]["samples"] == 6000
+    assert b.meta["final_cost"]["heldout_mean"] < a.meta["final_cost"]["heldout_mean"]
+    with pytest.raises(SystemExit):
+        train_cli.main([*base[:-6], "--set", "nu=7", "--samples", "100", "--init", str(first), "--out", str(second)])

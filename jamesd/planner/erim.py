@@ -21,6 +21,7 @@ The parameters of all stages live in one flat float64 vector; :func:`unpack` giv
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -408,11 +409,19 @@ class TrainResult:
     completed: bool  # False when interrupted (Ctrl-C / stop request) before all samples
 
 
-def _identity(p: Preset, cfg: TrainConfig) -> str:
+def _identity(p: Preset, cfg: TrainConfig, init: np.ndarray | None = None) -> str:
     """What must match for a checkpoint to be resumed (the problem and the run, not the checkpoint interval)."""
     c = asdict(cfg)
     c.pop("checkpoint_every_s")
-    return json.dumps({"preset": asdict(p), "train": c}, sort_keys=True)
+    ident: dict[str, Any] = {"preset": asdict(p), "train": c}
+    if init is not None:
+        ident["init_sha256"] = hashlib.sha256(np.ascontiguousarray(init, dtype=np.float64).tobytes()).hexdigest()
+    return json.dumps(ident, sort_keys=True)
+
+
+def pack(net: network.Network) -> np.ndarray:
+    """The flat parameter vector θ of a network (inverse of :func:`unpack`)."""
+    return np.concatenate([net.K.ravel(), net.k.ravel(), net.C.ravel(), net.b.ravel()]).astype(np.float64)
 
 
 def save_checkpoint(path: Path, state: np.ndarray, step: int, seconds: float, cost: float, ident: str) -> None:
@@ -519,22 +528,26 @@ def _child(p: Preset, cfg: TrainConfig, rank: int, shm_name: str, size: int, sta
 
 
 def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, progress: TextIO | None = None,
-          stop: Callable[[], bool] | None = None) -> TrainResult:
+          stop: Callable[[], bool] | None = None, init: np.ndarray | None = None) -> TrainResult:
     """Train the chain for preset ``p``; resumes from ``checkpoint`` if it exists and saves it periodically.
 
     Ctrl-C (SIGINT, in the main thread) or ``stop()`` returning True ends the run at the next sync with a
     checkpoint saved; ``TrainResult.completed`` then is False. ``progress`` gets a progress bar (e.g. stderr).
+    ``init`` (flat θ, see :func:`pack`) starts from trained parameters instead of the initialisation rule
+    (continued training with a fresh optimiser state and step-size schedule).
     """
     P = n_params(p.N, p.nu)
     size = 3 * P
-    ident = _identity(p, cfg)
+    if init is not None and np.shape(init) != (P,):
+        raise ValueError(f"init has {np.size(init)} parameters, the preset's chain has {P} (N={p.N}, nu={p.nu})")
+    ident = _identity(p, cfg, init)
     ckpt = Path(checkpoint) if checkpoint else None
     start_step, seconds_before, cost0 = 0, 0.0, float("nan")
     if ckpt is not None and ckpt.exists():
         state, start_step, seconds_before, cost0 = load_checkpoint(ckpt, ident, size)
     else:
         state = np.zeros(size)
-        state[:P] = init_params(p.N, p.nu, np.random.default_rng([int(cfg.seed), 0]))
+        state[:P] = init_params(p.N, p.nu, np.random.default_rng([int(cfg.seed), 0])) if init is None else init
     samples_per_step = cfg.batch * cfg.workers
     bar = Progress(cfg.steps * samples_per_step, progress)
     t0 = time.monotonic()
@@ -612,13 +625,13 @@ def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, pro
                        running_cost=cost, completed=k >= cfg.steps)
 
 
-def snapshot(p: Preset, cfg: TrainConfig, checkpoint: str | Path) -> TrainResult:
+def snapshot(p: Preset, cfg: TrainConfig, checkpoint: str | Path, init: np.ndarray | None = None) -> TrainResult:
     """The state of a run (in progress or interrupted) from its checkpoint, as a TrainResult for :func:`export`."""
     ckpt = Path(checkpoint)
     if not ckpt.exists():
         raise ValueError(f"checkpoint {ckpt} does not exist")
     P = n_params(p.N, p.nu)
-    state, step, seconds, cost = load_checkpoint(ckpt, _identity(p, cfg), 3 * P)
+    state, step, seconds, cost = load_checkpoint(ckpt, _identity(p, cfg, init), 3 * P)
     return TrainResult(theta=state[:P].copy(), samples=step * cfg.batch * cfg.workers, steps=step,
                        seconds=seconds, running_cost=cost, completed=step >= cfg.steps)
 

@@ -32,7 +32,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from jamesd.planner import erim
+from jamesd.planner import erim, network
 from jamesd.planner.problem import NX, PRESETS, Preset, get_preset
 
 _VECTOR_FIELDS = ("V", "VN")
@@ -155,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", type=Path, help="checkpoint file: resumed if it exists, saved periodically")
     ap.add_argument("--checkpoint-every", type=float, help=f"seconds between saves (default {d.checkpoint_every_s:g})")
     ap.add_argument("--out", type=Path, required=True, help="weights file to write (.npz)")
+    ap.add_argument("--init", type=Path, metavar="WEIGHTS",
+                    help="continue training from a weights file of the same preset shape (fresh optimiser)")
     ap.add_argument("--snapshot", action="store_true",
                     help="export the current state of --checkpoint (a run in progress or interrupted), no training")
     ap.add_argument("--no-certify", action="store_true", help="skip the certificate against the exact solver")
@@ -206,11 +208,22 @@ def main(argv: list[str] | None = None) -> int:
               f"{cfg.workers} worker(s)\n")
     if args.snapshot and args.checkpoint is None:
         ap.error("--snapshot needs --checkpoint")
+    init, extra = None, {}
+    if args.init is not None:
+        try:
+            start = network.load(args.init)
+        except network.WeightsError as e:
+            ap.error(f"--init: {e}")
+        if (start.N, start.nu) != (preset.N, preset.nu):
+            ap.error(f"--init {args.init}: N={start.N}, nu={start.nu} but the preset has N={preset.N}, nu={preset.nu}")
+        init = erim.pack(start)
+        extra["init"] = {"file": str(args.init), "samples": int(start.meta.get("samples", 0))}
     try:
         if args.snapshot:
-            result = erim.snapshot(preset, cfg, args.checkpoint)
+            result = erim.snapshot(preset, cfg, args.checkpoint, init)
         else:
-            result = erim.train(preset, cfg, checkpoint=args.checkpoint, progress=None if args.quiet else log)
+            result = erim.train(preset, cfg, checkpoint=args.checkpoint, progress=None if args.quiet else log,
+                                init=init)
     except ValueError as e:  # a checkpoint from another configuration
         log.write(f"jamesd-train: error: {e}\n")
         return 2
@@ -221,7 +234,11 @@ def main(argv: list[str] | None = None) -> int:
     net = erim.export(result, preset, cfg, args.out, certify=not args.no_certify,
                       certify_kwargs={"n_fh": args.cert_fh, "n_rh": args.cert_rh, "rh_steps": args.cert_steps},
                       log=log, extra_meta={"command": " ".join(["jamesd-train", *(sys.argv[1:] if argv is None
-                                                                                    else argv)])})
+                                                                                    else argv)]), **extra})
+    if init is not None:  # the network has seen the samples of its starting point too
+        net.meta["samples_this_run"] = net.meta["samples"]
+        net.meta["samples"] = net.meta["samples"] + extra["init"]["samples"]
+        network.save(net, args.out)
     side = args.out.with_suffix(".json")
     side.write_text(json.dumps(net.meta, indent=2, sort_keys=True) + "\n")
     summary = {"out": str(args.out), "samples": result.samples, "seconds": round(result.seconds, 1),
