@@ -127,6 +127,8 @@ class Daemon:
         self.driver: Any = None
         self.zio: Any = None
         self.clock = RateClock(self.period_s, stats=LoopStats())
+        self.realtime: dict[str, Any] = {"sched_fifo": False, "mlockall": False, "gc_frozen": False,
+                                         "warnings": ["disabled (--no-rt / loop.realtime = false)"]}
 
     # ----------------------------------------------------------------------------------------------------------
     # lifecycle
@@ -296,7 +298,9 @@ class Daemon:
                 return self.exit_status
             if self._stop_reason is None:
                 if self.cfg.loop.realtime:
-                    setup_realtime(self.cfg.loop.rt_priority)
+                    rt = setup_realtime(self.cfg.loop.rt_priority)
+                    self.realtime = {"sched_fifo": rt.sched_fifo, "mlockall": rt.mlockall,
+                                     "gc_frozen": rt.gc_frozen, "warnings": rt.warnings}
                 self.notifier.ready(f"active, {self.cfg.loop.period_ms:g} ms, {self._hw_desc}")
                 self._loop()
             return self.exit_status
@@ -344,7 +348,7 @@ class Daemon:
         """Loop statistics for the recording and the final log line."""
         st = self.clock.stats
         return {"ticks": st.count, "overruns": st.overruns, "skipped": st.skipped,
-                "max_late_us": st.max_late_us, "percentiles_us": st.percentiles()}
+                "max_late_us": st.max_late_us, "percentiles_us": st.percentiles(), "realtime": self.realtime}
 
     def _advance_emulator(self, seconds: float) -> None:
         if self.emulator is not None:
@@ -562,6 +566,10 @@ class Daemon:
             msg["target_seq"] = zt.seq
         msg["late_us"] = clock.late_ns * 1e-3
         st = clock.stats
+        prev = st.phase_us[(st.count - 1) % st.capacity]  # the previous tick's row (this one is not finished)
+        ph = msg["phase_us"]
+        for k in range(5):
+            ph[k] = float(prev[k])
         msg["overruns"] = st.overruns
         msg["skipped"] = st.skipped
         msg["rejected"] = zt.rejected

@@ -165,6 +165,7 @@ STATE_FIELDS: dict[str, str] = {
     "target": "[3] float or nil: newest accepted target, m",
     "err": "float: |target - x| (m), nil without a target",
     "late_us": "float: this tick's wake-up lateness, µs",
+    "phase_us": "[5] float: the previous tick's phase times read, plan, clik (+safety), write, publish, µs",
     "overruns": "int: ticks that ran past their next deadline since start",
     "skipped": "int: periods skipped since start",
     "rejected": "int: target payloads rejected since start",
@@ -175,7 +176,7 @@ STATE_FIELDS: dict[str, str] = {
 }
 """Every field of a state message, with its type and unit."""
 
-_STATE_LISTS = {"q": 4, "qd": 4, "qd_cmd": 4, "x": 3, "x_ref": 3, "xd_ref": 3}
+_STATE_LISTS = {"q": 4, "qd": 4, "qd_cmd": 4, "x": 3, "x_ref": 3, "xd_ref": 3, "phase_us": 5}
 _STATE_INTS = ("tick", "overruns", "skipped", "rejected", "targets")
 
 
@@ -191,8 +192,8 @@ class StateEncoder:
             "t": 0.0, "tick": 0, "mode": "unconfigured", "held": False,
             "q": [0.0] * 4, "qd": [0.0] * 4, "qd_cmd": [0.0] * 4,
             "x": [0.0] * 3, "x_ref": [0.0] * 3, "xd_ref": [0.0] * 3,
-            "target": None, "err": None, "late_us": 0.0, "overruns": 0, "skipped": 0, "rejected": 0,
-            "targets": 0, "target_seq": None, "saturated": False, "faults": [],
+            "target": None, "err": None, "late_us": 0.0, "phase_us": [0.0] * 5, "overruns": 0, "skipped": 0,
+            "rejected": 0, "targets": 0, "target_seq": None, "saturated": False, "faults": [],
         }
         self._packer = msgpack.Packer(use_bin_type=True, autoreset=True)
 

@@ -195,6 +195,9 @@ def test_state_stream_never_exceeds_speed_or_limits(session: Session) -> None:
     assert all(st["mode"] == "active" and not st["faults"] for st in states)
     ticks = [st["tick"] for st in states]
     assert all(b > a for a, b in itertools.pairwise(ticks))
+    phases = np.array([st["phase_us"] for st in states[10:]])
+    assert (phases >= 0).all()
+    assert np.median(phases[:, 1] + phases[:, 2]) < 2000.0  # plan + CLIK/safety: a small part of the 10 ms
 
 
 def test_can_log_commands_within_speed_and_limits(session: Session) -> None:
@@ -303,6 +306,8 @@ def test_recording_has_config_and_weights_hash(session: Session) -> None:
     assert meta["exit_status"] == 0 and meta["virtual"] is True
     assert len(meta["weights_sha256"]) == 64
     assert meta["loop"]["ticks"] == meta["states"]
+    assert meta["loop"]["realtime"]["sched_fifo"] is False  # --no-rt
+    assert set(meta["loop"]["percentiles_us"]) >= {"late", "read", "plan", "clik", "write", "publish"}
     rec_cfg = load(session.record / "config.toml")
     assert (rec_cfg.robot, rec_cfg.clik, rec_cfg.safety, rec_cfg.can) == (CFG.robot, CFG.clik, CFG.safety, CFG.can)
     assert rec_cfg.loop.realtime is False  # --no-rt, resolved
