@@ -176,6 +176,11 @@ STATE_FIELDS: dict[str, str] = {
 }
 """Every field of a state message, with its type and unit."""
 
+STATE_REQUIRED: tuple[str, ...] = ("t", "tick", "mode", "q", "qd", "qd_cmd", "x", "x_ref", "xd_ref", "target",
+                                   "late_us", "overruns", "rejected", "faults")
+"""The fields every state message has (the contract); the others of :data:`STATE_FIELDS` are checked when present,
+so a client keeps working with a daemon that has more, or fewer, of the optional ones."""
+
 _STATE_LISTS = {"q": 4, "qd": 4, "qd_cmd": 4, "x": 3, "x_ref": 3, "xd_ref": 3, "phase_us": 5}
 _STATE_INTS = ("tick", "overruns", "skipped", "rejected", "targets")
 
@@ -210,15 +215,17 @@ def decode_state(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
         raise MessageError(R_NOT_MSGPACK, f"{type(exc).__name__}: {exc}") from None
     if not isinstance(obj, dict):
         raise MessageError(R_NOT_MAP, "state must be a map")
-    for k in STATE_FIELDS:
+    for k in STATE_REQUIRED:
         if k not in obj:
             raise MessageError(R_MISSING, f"state lacks {k!r}")
     for k, n in _STATE_LISTS.items():
+        if k not in obj:
+            continue
         v = obj[k]
         if not isinstance(v, list) or len(v) != n or not all(_is_number(e) for e in v):
             raise MessageError(R_BAD_TYPE, f"state {k!r} must be {n} numbers")
     for k in _STATE_INTS:
-        if not isinstance(obj[k], int) or isinstance(obj[k], bool):
+        if k in obj and (not isinstance(obj[k], int) or isinstance(obj[k], bool)):
             raise MessageError(R_BAD_TYPE, f"state {k!r} must be an integer")
     if obj["target"] is not None and (not isinstance(obj["target"], list) or len(obj["target"]) != 3):
         raise MessageError(R_BAD_TYPE, "state 'target' must be 3 numbers or nil")

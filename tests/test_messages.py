@@ -125,5 +125,11 @@ def test_decode_state_rejects_malformed() -> None:
     del bad["x"]
     with pytest.raises(m.MessageError):
         m.decode_state(pk(bad))
+    older = {k: v for k, v in good.items() if k in m.STATE_REQUIRED}  # a daemon without the optional fields
+    assert m.decode_state(pk(older))["q"] == good["q"]
+    bad = dict(good)
+    bad["phase_us"] = [1.0]
+    with pytest.raises(m.MessageError):
+        m.decode_state(pk(bad))
     with pytest.raises(m.MessageError):
         m.decode_state(b"\xc1")
