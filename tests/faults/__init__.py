@@ -1,0 +1,1 @@
+"""The fault matrix of docs/safety.md, one end-to-end test per fault (emulator + daemon)."""
