@@ -27,9 +27,32 @@ FIGURES: tuple[str, ...] = ("fig7_path.png", "fig8_cartesian.png", "fig9_joints.
 MISSING_MATPLOTLIB = "jamesd plot needs matplotlib, the optional extra: pip install 'jamesd[plot]'"
 
 C_MEAS = "#1f5fbf"    # measured (blue, as the paper's "neural" trajectory)
+C_RAW = "#8fb3e8"     # measured, per tick (light blue, under its moving mean)
 C_REF = "#ff8c00"     # planner reference / command
 C_TARGET = "#d62728"  # targets ("desired", red)
 C_LIMIT = "#555555"
+
+
+SMOOTH_S = 0.05
+"""Measured velocities are also drawn as a centred moving mean over this window (s); per-tick values are noisy
+(encoder quantisation, the boards' PID tracking, stick-slip), and drawn faintly underneath."""
+
+
+def moving_mean(a: np.ndarray, n: int) -> np.ndarray:
+    """Centred moving mean of ``a`` [N] or [N, k] along axis 0 over ``n`` samples (shrinking at the ends)."""
+    if n <= 1 or a.shape[0] == 0:
+        return a.copy()
+    kernel = np.ones(n)
+    a2 = a.reshape(a.shape[0], -1)
+    out = np.empty_like(a2, dtype=float)
+    norm = np.convolve(np.ones(a2.shape[0]), kernel, mode="same")
+    for j in range(a2.shape[1]):
+        out[:, j] = np.convolve(a2[:, j], kernel, mode="same") / norm
+    return out.reshape(a.shape)
+
+
+def _smooth_n(rec: Recording) -> int:
+    return max(1, round(SMOOTH_S / rec.period_s))
 
 
 class PlotError(RuntimeError):
@@ -105,6 +128,7 @@ def fig8(rec: Recording) -> Any:
     act = rec.active
     tgt = _target_steps(rec)
     v = hand_velocity(rec)
+    vs = moving_mean(v[act], _smooth_n(rec))
     for j, name in enumerate("xyz"):
         ap, av = axes[j, 0], axes[j, 1]
         ap.plot(t[act], tgt[act, j], color=C_TARGET, lw=1.5, drawstyle="steps-post", label="target (desired)")
@@ -112,8 +136,9 @@ def fig8(rec: Recording) -> Any:
         ap.plot(t[act], rec.x[act, j], color=C_MEAS, lw=1.6, label="measured")
         ap.set_ylabel(f"{name} [m]")
         av.axhline(0.0, color=C_LIMIT, lw=0.5)
-        av.plot(t[act], rec.xd_ref[act, j], "--", color=C_REF, lw=1.2, label="reference ẋ*")
-        av.plot(t[act], v[act, j], color=C_MEAS, lw=1.0, label="measured")
+        av.plot(t[act], v[act, j], color=C_RAW, lw=0.6, label="measured, per tick")
+        av.plot(t[act], vs[:, j], color=C_MEAS, lw=1.4, label=f"measured, {SMOOTH_S * 1e3:.0f} ms mean")
+        av.plot(t[act], rec.xd_ref[act, j], "--", color=C_REF, lw=1.6, label="reference ẋ*")
         av.set_ylabel(f"d{name}/dt [m/s]")
         for a in (ap, av):
             a.grid(True, alpha=0.3)
@@ -136,6 +161,7 @@ def fig9(rec: Recording) -> Any:
     act = rec.active
     robot = rec.config.robot
     qd_max = rec.config.safety.qd_max_deg_s
+    qds = moving_mean(rec.qd_deg_s[act], _smooth_n(rec))
     for i, joint in enumerate(robot.joints):
         ap, av = axes[i, 0], axes[i, 1]
         ap.plot(t[act], rec.q_deg[act, i], color=C_MEAS, lw=1.6, label="measured")
@@ -150,8 +176,9 @@ def fig9(rec: Recording) -> Any:
         av.axhspan(-qd_max, qd_max, color="#2ca02c", alpha=0.06)
         for lim, lab in ((qd_max, f"±{qd_max:g} °/s saturation"), (-qd_max, None)):
             av.axhline(lim, color=C_TARGET, ls="--", lw=1.0, label=lab)
-        av.plot(t[act], rec.qd_deg_s[act, i], color=C_MEAS, lw=0.8, alpha=0.8, label="measured")
-        av.plot(t[act], rec.qd_cmd_deg_s[act, i], color=C_REF, lw=1.3, label="commanded (safe)")
+        av.plot(t[act], rec.qd_deg_s[act, i], color=C_RAW, lw=0.6, label="measured, per tick")
+        av.plot(t[act], qds[:, i], color=C_MEAS, lw=1.3, label=f"measured, {SMOOTH_S * 1e3:.0f} ms mean")
+        av.plot(t[act], rec.qd_cmd_deg_s[act, i], color=C_REF, lw=1.5, label="commanded (safe)")
         av.set_ylim(-1.6 * qd_max, 1.6 * qd_max)
         av.set_ylabel(f"{joint.name} rate [deg/s]")
         for a in (ap, av):
@@ -159,7 +186,8 @@ def fig9(rec: Recording) -> Any:
     axes[0, 0].set_title("joint positions (model convention, Table I limits)")
     axes[0, 1].set_title("joint velocities")
     axes[0, 0].legend(loc="best", fontsize=8)
-    axes[0, 1].legend(loc="upper right", fontsize=8, ncol=3)
+    handles, labels = axes[0, 1].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=9)
     for a in axes[-1]:
         a.set_xlabel("time since the first target [s]")
     fig.suptitle("Fig. 9 — joint positions and velocities — " + _title(rec), fontsize=12)

@@ -66,7 +66,8 @@ def test_fig9_draws_limits_and_saturation(rec_dir):
         # the commanded rate is drawn and never beyond the saturation lines; the measured one is (30 deg/s peak)
         labels = {ln.get_label(): ln for ln in axes[i, 1].get_lines()}
         assert np.nanmax(np.abs(labels["commanded (safe)"].get_ydata())) <= qd_max
-    assert np.nanmax(np.abs(dict((ln.get_label(), ln) for ln in axes[0, 1].get_lines())["measured"].get_ydata())) > 25
+    raw = {ln.get_label(): ln for ln in axes[0, 1].get_lines()}["measured, per tick"]
+    assert np.nanmax(np.abs(raw.get_ydata())) > 25
 
 
 def test_fig7_shows_each_target_once_and_the_path(rec_dir):
@@ -106,3 +107,12 @@ def test_without_matplotlib_says_how_to_install(rec_dir, monkeypatch, capsys):
     assert plot.main([str(rec_dir)]) == 1
     assert "pip install 'jamesd[plot]'" in capsys.readouterr().err
     assert not (rec_dir / "plots").exists()
+
+
+def test_moving_mean_is_centred_and_keeps_constants():
+    a = np.zeros(11)
+    a[5] = 5.0
+    m = plot.moving_mean(a, 5)
+    assert np.allclose(m[3:8], 1.0) and m[2] == 0.0 and m[8] == 0.0
+    c = np.full((7, 2), 3.0)
+    assert np.allclose(plot.moving_mean(c, 4), 3.0)  # the ends shrink the window instead of padding zeros
