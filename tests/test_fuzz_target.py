@@ -1,7 +1,7 @@
 """Fuzzing the target (and command) payload decoders with Hypothesis, through the daemon's own subscriber.
 
-Payloads are arbitrary bytes, arbitrary msgpack documents (nested maps, arrays, strings, binary, integers of any
-size, floats with NaN/inf, booleans, nil) and near-valid targets (``{"p": [...]}`` with wrong lengths, NaN, inf,
+Payloads are arbitrary bytes, msgpack documents (maps, arrays, strings, binary, integers of any size, floats with
+NaN/inf, booleans, nil) and near-valid targets (``{"p": [...]}`` with wrong lengths, NaN, inf,
 huge values, booleans, extra keys, odd ``stamp``/``seq``). Each is offered to
 :class:`jamesd.zenoh_io.TargetSubscriber` exactly as a received sample: it is accepted (the stored target is then
 finite and within ``MAX_TARGET_NORM_M``) or rejected with one of the known reasons, counted once, and no exception
@@ -30,21 +30,26 @@ FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.function_scoped_fixture])
 
-_scalars = (st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats(allow_nan=True)
-            | st.text(max_size=8) | st.binary(max_size=8))
-_docs = st.recursive(_scalars, lambda c: st.lists(c, max_size=5) | st.dictionaries(
-    st.text(max_size=6) | st.sampled_from(["p", "stamp", "seq", "cmd"]), c, max_size=4), max_leaves=12)
-_num = st.floats(allow_nan=True, allow_infinity=True) | st.integers(-(2**63), 2**63 - 1) | st.booleans()
+_special = st.sampled_from([0.0, -0.0, 0.25, -0.3, 1e308, -1e308, 5.0, 5.0000001, float("nan"), float("inf"),
+                             float("-inf"), 2**63 - 1, -(2**63), 2**64 - 1, True, False, None, "0.1", b"\x00"])
+_scalars = (_special | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=4)
+            | st.binary(max_size=4))
+_keys = st.sampled_from(["p", "stamp", "seq", "cmd", "P", "", "x"]) | st.text(max_size=3)
+# shallow documents (deep nesting costs Hypothesis time and reaches nothing new: the decoder looks one level down)
+_docs = (st.dictionaries(_keys, _scalars | st.lists(_scalars, max_size=4), max_size=4)
+         | st.lists(_scalars, max_size=4) | _scalars)
 _near = st.fixed_dictionaries(
-    {"p": st.lists(_num, min_size=0, max_size=5) | _scalars},
-    optional={"stamp": _num | _scalars, "seq": _num | _scalars, "x": _scalars})
+    {"p": st.lists(_special | st.floats(-6.0, 6.0), min_size=0, max_size=5) | _scalars},
+    optional={"stamp": _scalars, "seq": _scalars, "x": _scalars})
 
 
 def _packed(obj: object) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-PAYLOADS = st.binary(max_size=64) | _docs.map(_packed) | _near.map(_packed) | st.binary(min_size=1000, max_size=1100)
+PAYLOADS = (st.binary(max_size=48) | _docs.map(_packed) | _near.map(_packed)
+            | st.tuples(st.integers(1000, 1040), st.binary(min_size=1, max_size=1)).map(
+                lambda nb: (nb[1] * nb[0])[:nb[0]]))  # around MAX_PAYLOAD_BYTES
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +82,7 @@ def test_every_target_payload_is_accepted_or_rejected_and_counted(subscriber: Ta
         assert set(subscriber.reasons) <= set(REASONS)
 
 
-@FUZZ
+@settings(FUZZ, max_examples=max(1000, EXAMPLES // 4))
 @given(payload=st.binary(max_size=32) | _docs.map(_packed)
        | st.dictionaries(st.just("cmd"), _scalars | st.sampled_from(["hold", "resume", "stop"])).map(_packed))
 def test_every_command_payload_is_decoded_or_rejected_with_a_reason(payload: bytes) -> None:
