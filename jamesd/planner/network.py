@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -201,7 +203,7 @@ def load(path: str | Path, period_s: float | None = None) -> Network:
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {key: z[key] for key in z.files}
-    except (OSError, ValueError, EOFError) as e:  # not a zip, truncated, or object arrays
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:  # not a zip, truncated, objects
         raise WeightsError(f"{src}: not a readable .npz weights file ({e})") from None
     missing = [key for key in _REQUIRED if key not in data]
     if missing:
