@@ -375,6 +375,9 @@ class Daemon:
         clock.start()
         while True:
             skipped = clock.wait()
+            if self._stop_reason is not None and self.mode != Mode.FAULT:  # signalled during the sleep: no more moves
+                log.info("stopping: %s", self._stop_reason)
+                return
             try:
                 self._tick(skipped, enc)
             except Exception as exc:  # a bug must not leave the arm moving: stop it and report, like a fault
