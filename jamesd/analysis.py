@@ -25,12 +25,13 @@ import numpy as np
 
 from jamesd.config import Config, ConfigError
 from jamesd.config import load as load_config
+from jamesd.loop import PHASES
+from jamesd.messages import STATE_REQUIRED
 from jamesd.recorder import CAN_LOG, CONFIG_FILE, RUN_FILE, STATE_FILE, sha256_file
 
 REACHED_M = 0.01
 """A target counts as reached once the hand is within this distance of it (m)."""
 
-_REQUIRED = ("t", "tick", "mode", "q", "qd", "qd_cmd", "x", "x_ref", "xd_ref", "target", "err", "saturated")
 
 
 class RecordingError(ValueError):
@@ -56,6 +57,8 @@ class Recording:
         target_seq: the target's ``seq`` (-1 where none or not given), [N].
         err: |target − x| (m), NaN without a target, [N].
         late_us: wake-up lateness of each tick (µs), [N].
+        phase_us: the previous tick's phase times (µs, :data:`jamesd.loop.PHASES` order), [N, 5]; NaN where the
+            recording's daemon did not publish them.
         saturated: the safety layer scaled or clamped the command, [N].
         faults: the faults reported during the run, in order of first appearance.
         skipped_maps: state maps that lacked a field or were not maps (counted, not read).
@@ -77,6 +80,7 @@ class Recording:
     target_seq: np.ndarray
     err: np.ndarray
     late_us: np.ndarray
+    phase_us: np.ndarray
     saturated: np.ndarray
     faults: list[str] = field(default_factory=list)
     skipped_maps: int = 0
@@ -149,7 +153,7 @@ def read_state_maps(directory: str | Path) -> tuple[list[dict[str, Any]], int]:
         unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False)
         try:
             for obj in unpacker:
-                if isinstance(obj, dict) and all(k in obj for k in _REQUIRED):
+                if isinstance(obj, dict) and all(k in obj for k in STATE_REQUIRED):
                     maps.append(obj)
                 else:
                     skipped += 1
@@ -180,7 +184,10 @@ def load_recording(directory: str | Path) -> Recording:
                 faults.append(f)
 
     def arr(key: str, width: int) -> np.ndarray:
-        return np.array([_vec(m[key], width) for m in maps], dtype=float).reshape(n, width)
+        rows = [_vec(m.get(key), width) for m in maps]
+        if any(len(r) != width for r in rows):
+            raise RecordingError(f"{d / STATE_FILE}: field {key!r} is not {width} numbers in every map")
+        return np.array(rows, dtype=float).reshape(n, width)
 
     def scalar(key: str, default: float = math.nan) -> np.ndarray:
         return np.array([default if m.get(key) is None else float(m[key]) for m in maps], dtype=float)
@@ -192,7 +199,9 @@ def load_recording(directory: str | Path) -> Recording:
         q_deg=arr("q", 4), qd_deg_s=arr("qd", 4), qd_cmd_deg_s=arr("qd_cmd", 4),
         x=arr("x", 3), x_ref=arr("x_ref", 3), xd_ref=arr("xd_ref", 3), target=arr("target", 3),
         target_seq=scalar("target_seq", -1.0).astype(np.int64), err=scalar("err"), late_us=scalar("late_us"),
-        saturated=np.array([bool(m["saturated"]) for m in maps], dtype=bool), faults=faults, skipped_maps=skipped)
+        phase_us=arr("phase_us", len(PHASES)),
+        saturated=np.array([bool(m.get("saturated", False)) for m in maps], dtype=bool), faults=faults,
+        skipped_maps=skipped)
 
 
 def hand_velocity(rec: Recording) -> np.ndarray:
@@ -339,6 +348,9 @@ def summary(rec: Recording) -> dict[str, Any]:
         "max_qd_cmd_deg_s": float(np.nanmax(np.abs(rec.qd_cmd_deg_s))) if len(rec) else 0.0,
         "late_us_median": float(np.median(late)) if late.size else math.nan,
         "late_us_max": float(np.max(late)) if late.size else math.nan,
+        "phase_us_median": {name: float(np.nanmedian(col)) if np.isfinite(col).any() else math.nan
+                            for name, col in zip(PHASES, (rec.phase_us[act] if act.any() else rec.phase_us).T,
+                                                 strict=True)},
         "weights_match": weights_match(rec), "skipped_maps": rec.skipped_maps,
     }
 
@@ -355,6 +367,9 @@ def format_summary(s: dict[str, Any]) -> str:
     lines.append(f"  saturated {100 * s['saturated_fraction']:.0f} % of active ticks, max |qd_cmd| "
                  f"{s['max_qd_cmd_deg_s']:.1f} deg/s, wake lateness median {s['late_us_median']:.0f} µs, "
                  f"max {s['late_us_max']:.0f} µs")
+    ph = s["phase_us_median"]
+    if any(math.isfinite(v) for v in ph.values()):
+        lines.append("  tick phases, median µs: " + ", ".join(f"{k} {v:.0f}" for k, v in ph.items()))
     wm = s["weights_match"]
     lines.append("  weights: " + {True: "file matches the recorded SHA-256", False: "file CHANGED since the run",
                                   None: "file not found (hash not checked)"}[wm])

@@ -67,6 +67,8 @@ def test_state_stream_reads_back_as_arrays(fig7_run):
     lo, hi = np.array(r.config.robot.q_min), np.array(r.config.robot.q_max)
     assert np.all(r.q_deg >= lo - 0.5) and np.all(r.q_deg <= hi + 0.5)
     assert analysis.weights_match(r) is True
+    # the daemon's own per-tick phase times came along (the previous tick's, so the first map has zeros)
+    assert np.all(np.isfinite(r.phase_us)) and np.median(r.phase_us[1:, 2]) > 0.0
 
 
 def test_targets_are_the_published_ones_and_the_hand_approaches_them(fig7_run):
@@ -145,6 +147,19 @@ def test_missing_pieces_name_the_file(tmp_path):
     (d / CONFIG_FILE).write_text("[loop]\nperiod_ms = 99\n")
     with pytest.raises(analysis.RecordingError, match="period_ms"):
         analysis.load_recording(d)
+
+
+def test_maps_with_only_the_contract_fields_read_with_defaults(tmp_path):
+    from jamesd.messages import STATE_REQUIRED
+
+    d = write_synthetic(tmp_path / "minimal", ticks=3)
+    with open(d / STATE_FILE, "rb") as f:
+        full = list(msgpack.Unpacker(f, raw=False))
+    (d / STATE_FILE).write_bytes(b"".join(msgpack.packb({k: m[k] for k in STATE_REQUIRED}) for m in full))
+    r = analysis.load_recording(d)
+    assert len(r) == 3 and r.skipped_maps == 0
+    assert np.isnan(r.err).all() and np.isnan(r.phase_us).all() and not r.saturated.any()
+    assert "tick phases" not in analysis.format_summary(analysis.summary(r))
 
 
 def test_synthetic_recording_config_round_trips(tmp_path):
