@@ -6,7 +6,8 @@
     python benchmarks/run_all.py --skip soak planner
 
 Each benchmark runs in its own Python process (so that one's real-time setup or memory does not touch the
-next), prints its own table and writes its own JSON (benchmarks/results/, or the file it names). The end shows
+next), prints its own table and writes its own JSON (benchmarks/results/, or the file it names; with ``--quick``
+benchmarks/results/quick/, so a smoke run never replaces the reference results). The end shows
 which ran, their exit status and wall time. BENCHMARKS.md lists the figures of a reference run.
 """
 
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+QUICK_DIR = HERE / "results" / "quick"
 
 
 @dataclass(frozen=True)
@@ -31,15 +33,16 @@ class Bench:
     full: tuple[str, ...]
     quick: tuple[str, ...]
     what: str
+    json_flag: bool = True  # takes --json PATH (quick runs write there, not over the reference results)
 
 
 SUITE: tuple[Bench, ...] = (
     Bench("tick", "tick.py", (), ("--ticks", "2000"), "compute time of one daemon tick by phase"),
     Bench("loop", "loop.py", (), ("--seconds", "5"), "wake lateness at 5/10/20 ms, with/without RT"),
     Bench("busload", "busload.py", (), ("--seconds", "0.5"), "CAN bus load per configuration and period"),
-    Bench("kinematics", "kinematics.py", (), ("--calls", "2000", "--repeats", "5"), "FK + Jacobian cost"),
-    Bench("clik_safety", "clik_safety.py", (), ("--calls", "500", "--repeats", "5"), "CLIK + safety cost"),
-    Bench("emulator", "emulator.py", (), ("--seconds", "1", "--repeat", "2"), "emulator real-time factor"),
+    Bench("kinematics", "kinematics.py", (), ("--calls", "2000", "--repeats", "5"), "FK + Jacobian cost", False),
+    Bench("clik_safety", "clik_safety.py", (), ("--calls", "500", "--repeats", "5"), "CLIK + safety cost", False),
+    Bench("emulator", "emulator.py", (), ("--seconds", "1", "--repeat", "2"), "emulator real-time factor", False),
     Bench("planner", "planner.py", (), ("--quick",), "planner cost, optimality gaps, reach"),
     Bench("soak", "soak.py", (), ("--minutes", "0.5"), "long run: memory, overruns, faults"),
 )
@@ -67,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
             done.append((b.name, "missing", 0.0))
             continue
         cmd = [sys.executable, str(script), *(b.quick if args.quick else b.full)]
+        if args.quick and b.json_flag:
+            cmd += ["--json", str(QUICK_DIR / f"{b.name}.json")]
         print(f"\n=== {b.name}: {b.what}\n$ python benchmarks/{b.script} {' '.join(cmd[2:])}", flush=True)
         t0 = time.monotonic()
         rc = subprocess.run(cmd, check=False).returncode
