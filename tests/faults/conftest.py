@@ -42,9 +42,12 @@ QD_MAX = CFG.safety.qd_max_deg_s
 LIMIT_TOL_DEG = 0.5
 """Measured joint angles may exceed Table I by this much (deg): the firmware clamps its desired position at the
 limit, the PID's own overshoot is allowed."""
-MEASURED_SPEED_FACTOR = 1.15
-"""Measured joint speeds over 100 ms windows may exceed the saturation by the boards' PID tracking overshoot
-(≈5–12 % on the emulator, tests/test_e2e.py)."""
+MEASURED_SPEED_FACTOR = 1.25
+"""Measured joint speeds over 100 ms windows may exceed the saturation by the boards' PID tracking overshoot.
+The commands never exceed it (checked exactly, state stream and wire). The joints' own motion overshoots it
+≈5–12 % in tests/test_e2e.py, and up to ≈23 % (q3: 29–31 °/s) when a far target makes the joint accelerate
+from rest to the saturation: it lags its first POSITION_MOVE targets by ≈0.5° and the firmware's minimum-jerk
+moves catch up faster than the speed field (docs/safety.md, fault matrix notes)."""
 
 _kin = ArmKinematics(CFG.robot)
 CENTRE = np.array(_kin.fk(np.radians([45.0, -10.0, -20.0, 60.0])))
@@ -122,6 +125,7 @@ def run_scenario(tmp: Path, faults: str | None = None, *, seconds: float = 5.0, 
     d = start_daemon(*extra, *args, "--duration", "60", record=rec)
     live: list[dict[str, Any]] = []
     streamer = TargetStreamer(d.client, moving_target)
+    d.streamer = streamer  # type: ignore[attr-defined]  # a ``during`` callback may pause or stop it
     rc: int | None = None
     try:
         assert d.client.wait_connected(5.0)
@@ -134,7 +138,7 @@ def run_scenario(tmp: Path, faults: str | None = None, *, seconds: float = 5.0, 
                 live.append(st)
                 if expect_fault and st["mode"] == "fault":
                     break
-        if move:
+        if streamer.is_alive():
             streamer.stop()
         if expect_fault:
             rc = d.wait_exit(15.0)
