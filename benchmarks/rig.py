@@ -10,8 +10,10 @@ activate, the daemon's own loop and tick, its LoopStats phase marks) and changes
 * the clock then jumps to the deadline: wall time spent inside a tick still counts on the loop's clock (an
   overrun is still an overrun), idle time does not exist.
 
-The daemon's per-tick ``_advance_emulator`` hook is the only attribute replaced (by a no-op, since the sleep
-advances the emulator); everything the tick runs is the daemon's code.
+What is replaced on the daemon: its ``clock`` (a :class:`jamesd.loop.RateClock` with this sleeper and clock),
+its per-tick ``_advance_emulator`` hook (a no-op, since the sleep advances the emulator) and, with
+``instrument``, its kinematics/planner/bus methods by timing wrappers that call the originals. Everything the
+tick runs is the daemon's code.
 """
 
 from __future__ import annotations
