@@ -106,7 +106,8 @@ class SimulatedRun:
     Args:
         cfg: the configuration (e.g. :func:`bench_config`).
         firmware: emulated boards' generation, ``g1`` or ``g2``.
-        ticks: loop ticks to run (the daemon stops itself after them, as with ``--duration``).
+        ticks: loop ticks to run (then the run asks the daemon to stop, as a signal would; a period skipped by an
+            overrun does not shorten the run).
         warmup_ticks: ticks at the start excluded from :attr:`bus` and from :meth:`phase_samples`.
         targets: target positions (m) offered in turn, each for ``hold_s`` of simulated time.
         broadcast_mask: if set, SET_BCAST_POLICY with this mask is sent to every board before the first tick
@@ -132,8 +133,7 @@ class SimulatedRun:
         self.broadcast_mask = broadcast_mask
         self.instrument = instrument
         channel = f"jamesd-bench-{os.getpid()}-{next(_runs)}"
-        self.opts = RunOptions(virtual=True, emulator_firmware=firmware, duration_s=ticks * self.period_s,
-                               virtual_channel=channel)
+        self.opts = RunOptions(virtual=True, emulator_firmware=firmware, virtual_channel=channel)
         self.daemon = Daemon(cfg, self.opts)
         self._clock = _SimClock(pure_sim)
         self.stats = LoopStats(capacity=ticks + 8)
@@ -163,6 +163,8 @@ class SimulatedRun:
         boards are not part of the daemon's real-time budget, and a FIFO process that never sleeps is throttled
         by the kernel (``sched_rt_runtime_us``: 50 ms stalls every second), which the real daemon never is.
         """
+        if self.stats.count >= self.ticks:
+            self.daemon.request_stop(f"benchmark: {self.ticks} ticks done")
         if self._sim_ns is None:  # first deadline: the daemon is active, instrument it once
             self._first_sleep()
             self._sim_ns = deadline_ns - round(self.period_s * 1e9)
@@ -262,7 +264,7 @@ class SimulatedRun:
 
     def phase_samples(self) -> dict[str, np.ndarray]:
         """Per-tick times (µs) after the warm-up: the daemon's phases, kinematics/planner calls and the total."""
-        n = min(self.stats.count, self.stats.capacity)
+        n = min(self.stats.count, self.stats.capacity, self.ticks)
         w = min(self.warmup_ticks, max(0, n - 1))
         ph = self.stats.phase_us[w:n]
         out = {name: ph[:, j].copy() for j, name in enumerate(self.stats.phases)}
