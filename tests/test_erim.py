@@ -268,3 +268,18 @@ def test_jamesd_train_init_continues_from_a_weights_file(tmp_path: Path) -> None
     assert b.meta["final_cost"]["heldout_mean"] < a.meta["final_cost"]["heldout_mean"]
     with pytest.raises(SystemExit):
         train_cli.main([*base[:-6], "--set", "nu=7", "--samples", "100", "--init", str(first), "--out", str(second)])
+
+
+def test_rh_states_follow_the_closed_loop_of_mu0() -> None:
+    p = PAPER.replace(name="small", N=4, nu=5)
+    theta = _theta(p, seed=31)
+    net = erim.to_network(theta, p)
+    got = erim.rh_states(theta, p, np.random.default_rng(5), 7, 4)
+    rng = np.random.default_rng(5)  # the same draws: starts, then the closed-loop lengths
+    xi = sample_states(rng, 7, p)
+    stop = rng.integers(1, 5, size=7)
+    for s in range(7):
+        x = xi[s:s + 1]
+        for _ in range(stop[s]):
+            x = step(x, net.mu(0, x), p.dt)
+        np.testing.assert_allclose(got[s], x[0], atol=1e-12)

@@ -268,6 +268,10 @@ class TrainConfig:
             log-uniform factor s in [near_scale, 1] and weighted 1/s² (so small errors, where the RH law μ_0 spends
             the end of every reach, weigh like large ones). 0 = the paper's uniform sampling.
         near_scale: smallest scale factor of the near-target samples.
+        rh_fraction: fraction of each mini-batch taken from receding-horizon closed loops of the current μ_0
+            (uniform starts run for 1..rh_horizon steps): trains the chain from the states where the online law
+            is evaluated (drawn once per sync block). 0 = off.
+        rh_horizon: longest closed loop of those samples (steps).
         precision: ``float64`` or ``float32``: arithmetic of the unrolled chain (parameters, optimiser state and
             gradient accumulation are float64 either way; float32 is ~1.3× faster here).
         workers: training processes (parameter averaging between them).
@@ -287,6 +291,8 @@ class TrainConfig:
     seed: int = 0
     near_fraction: float = 0.0
     near_scale: float = 0.01
+    rh_fraction: float = 0.0
+    rh_horizon: int = 150
     precision: str = "float64"
     workers: int = 2
     sync_every: int = 20
@@ -304,6 +310,10 @@ class TrainConfig:
             raise ValueError("lr and lr_final must be > 0")
         if not 0.0 <= self.near_fraction <= 1.0:
             raise ValueError("near_fraction must be in [0, 1]")
+        if not (0.0 <= self.rh_fraction <= 1.0 and self.near_fraction + self.rh_fraction <= 1.0):
+            raise ValueError("rh_fraction must be in [0, 1] and near_fraction + rh_fraction <= 1")
+        if self.rh_horizon < 1:
+            raise ValueError("rh_horizon must be >= 1")
         if not 0.0 < self.near_scale <= 1.0:
             raise ValueError("near_scale must be in (0, 1]")
         if not 0.0 <= self.momentum < 1.0:
@@ -471,6 +481,10 @@ def _run_blocks(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, start
         rng = _worker_rng(cfg.seed, rank, block)
         n_here = min(every * (block + 1), steps) - k
         xi, w = draw_states(rng, n_here, cfg, p)
+        m_rh = round(cfg.rh_fraction * cfg.batch)
+        if m_rh:
+            xi[:, cfg.batch - m_rh:] = rh_states(opt.theta, p, rng, n_here * m_rh, cfg.rh_horizon).reshape(
+                n_here, m_rh, NX)
         for j in range(n_here):
             chain.loss_grad(opt.theta, xi[j], grad, None if w is None else w[j])
             opt.step(grad, k + j)
@@ -501,6 +515,25 @@ def draw_states(rng: np.random.Generator, n_batches: int, cfg: TrainConfig,
     w = np.ones((n_batches, B))
     w[:, :m] = 1.0 / (s * s)
     return xi, w
+
+
+def rh_states(theta: np.ndarray, p: Preset, rng: np.random.Generator, n: int, horizon: int) -> np.ndarray:
+    """n states visited by the receding-horizon closed loop ξ_{t+1} = f(ξ_t, μ_0(ξ_t)) of the chain θ.
+
+    Each starts uniform and runs an independent random number of steps in 1..horizon (ξ in m, m/s).
+    """
+    K, k, C, b = unpack(theta, p.N, p.nu)
+    Ks = K[0] / p.in_scale
+    A, Bm = step_matrices(p.dt)
+    xi = sample_states(rng, n, p)
+    stop = rng.integers(1, horizon + 1, size=n)
+    out = np.empty_like(xi)
+    for t in range(1, int(stop.max()) + 1):
+        u = p.U * np.tanh(np.tanh(xi @ Ks.T + k[0]) @ C[0].T + b[0])
+        xi = xi @ A.T + u @ Bm.T
+        hit = stop == t
+        out[hit] = xi[hit]
+    return out
 
 
 def _child(p: Preset, cfg: TrainConfig, rank: int, shm_name: str, size: int, start_step: int,
