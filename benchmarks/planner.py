@@ -116,12 +116,16 @@ def time_training(p: Preset, samples: int) -> dict:
 # ----------------------------------------------------------------------------------------------------------------
 # reach step responses
 
-def step_responses(p: Preset, dist: float, T: float, names: list[str]) -> dict:
-    """Exact-MPC step response to a still target ``dist`` m away along each named direction."""
+def step_responses(p: Preset, dist: float, T: float, names: list[str], net: Any = None) -> dict:
+    """Step response to a still target ``dist`` m away along each named direction: exact MPC, or the trained μ_0
+    of ``net`` when given."""
     xi0 = np.zeros((len(names), NX))
     for b, k in enumerate(names):
         xi0[b, POS] = dist * _unit(DIRECTIONS[k])
-    cl = exact.mpc_closed_loop(xi0, round(T / p.dt), p)
+    if net is None:
+        cl = exact.mpc_closed_loop(xi0, round(T / p.dt), p)
+    else:
+        cl = exact.policy_closed_loop(lambda x: net.mu(0, x), xi0, round(T / p.dt), p)
     out = {}
     for b, k in enumerate(names):
         m = exact.reach_metrics(cl.xi[b], cl.u[b], p.dt)
@@ -141,7 +145,7 @@ def print_responses(title: str, res: dict) -> None:
               f"{r['peak_speed_m_s']:7.3f} m/s")
 
 
-def reach_section(quick: bool) -> dict:
+def reach_section(quick: bool, nets: dict[str, Any]) -> dict:
     out: dict[str, Any] = {}
     for name in ("paper", "reach"):
         names = {"paper": ["x", "z"], "reach": ["x", "xyz"]}[name] if quick else list(DIRECTIONS)
@@ -160,6 +164,10 @@ def reach_section(quick: bool) -> dict:
               f"{x['overshoot_mm']:6.1f} | {xyz['overshoot_mm']:5.1f} {x['peak_speed_m_s']:7.3f} | "
               f"{xyz['peak_speed_m_s']:5.3f}")
     out["reach_sweep"] = sweep
+    for wname, net in nets.items():
+        res = step_responses(net.preset(), 0.30, 3.0, ["x", "xyz"] if quick else list(DIRECTIONS), net)
+        print_responses(f"trained μ_0 of {wname} in its own closed loop: still target 0.30 m away", res)
+        out.setdefault("trained", {})[wname] = res
     return out
 
 
@@ -223,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
                                        "numpy": np.__version__, "machine": platform.machine()},
                               "quick": bool(args.quick), "weights": {}}
     nets = {}
-    if weights and sections & {"timing", "gaps"}:
+    if weights and sections & {"timing", "gaps", "reach"}:
         from jamesd.planner import network
 
         for w in weights:
@@ -283,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
             report.setdefault("training", {})[name] = tr
 
     if "reach" in sections:
-        report["reach"] = reach_section(args.quick)
+        report["reach"] = reach_section(args.quick, nets)
 
     if "arm" in sections:
         report["arm_hand_speed_m_s"] = arm_speed_section(10 if args.quick else 300)
