@@ -1,0 +1,216 @@
+"""SIGTERM and SIGKILL while the arm moves.
+
+SIGTERM: `jamesd --virtual` subprocess; the daemon stops the arm, idles and disables the boards, exits 0.
+
+SIGKILL: the daemon cannot react, so what the boards do afterwards is the whole safety story (docs/safety.md,
+command mode). The emulator therefore runs in its own process, ``jamesd-emulator`` on python-can's
+``udp_multicast`` interface, and jamesd connects to it with ``--can-interface udp_multicast``; both run inside a
+private network namespace (``unshare -rn``, ``lo`` up with multicast and a 224.0.0.0/4 route), so that no
+multicast frame leaves this machine. The scenario (``python -m tests.faults.test_signals``, run inside the
+namespace) sends a target far enough away that the joints run at the saturation, SIGKILLs jamesd, and measures
+from the emulator's side (its status lines: the arm's link angles, every 20 ms) how far each joint travels after
+the kill. Goal: ≤ 1°. The defaults (look-ahead 50 ms, reference band 1°) allow up to 2.25° by construction and
+the measured q0 travel is 2.1–2.3°: that bound is what their test asserts. ``can.lookahead_s = 0.025`` with
+``loop.reference_band_deg = 0.25`` meets 1°, at the price of slower joints (both runs are tested).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.e2e_helpers import CONTROLLER_IDLE, DISABLE_PWM_PAD, POSITION_MOVE, VELOCITY_MOVE, commands_to
+from tests.faults.conftest import JOINTS, QD_MAX, Outcome, assert_safe, joint_track, run_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+GROUP = "239.74.163.9"  # multicast group, only ever inside the private namespace
+TRAVEL_GOAL_DEG = 1.0
+
+
+# --------------------------------------------------------------------------------------------------------------
+# SIGTERM
+
+@pytest.fixture(scope="module")
+def sigterm(tmp_path_factory: pytest.TempPathFactory) -> Outcome:
+    info: dict[str, Any] = {}
+
+    def during(d: Any, live: list[dict[str, Any]]) -> None:
+        live.extend(d.client.states(3.0))
+        info["moving"] = max(abs(v) for v in live[-1]["qd_cmd"])
+        info["rc"], info["exit_s"] = d.terminate()
+
+    out = run_scenario(tmp_path_factory.mktemp("sigterm"), during=during)
+    out.extra.update(info)
+    return out
+
+
+def test_sigterm_mid_motion_stops_idles_disables_and_exits_0_within_2s(sigterm: Outcome) -> None:
+    x = sigterm.extra
+    assert x["moving"] > 2.0, "the arm was not moving when SIGTERM came"
+    assert x["rc"] == 0 and x["exit_s"] < 2.0
+    frames = sigterm.frames
+    for j in JOINTS:
+        cmds = [(code, t) for code, axis, _d, t in commands_to(frames, j.board) if axis == j.channel]
+        last_move = max(t for c, t in cmds if c == POSITION_MOVE)
+        after = [c for c, t in cmds if t > last_move]
+        assert after[:1] == [VELOCITY_MOVE], (j.name, after)  # zero velocity first
+        assert after.index(CONTROLLER_IDLE) < after.index(DISABLE_PWM_PAD), (j.name, after)
+        t, q = joint_track(frames, j)
+        under_power = (t >= last_move) & (t <= min(tt for c, tt in cmds if c == CONTROLLER_IDLE))
+        travel = np.abs(q[under_power] - q[under_power][0]).max()
+        # stopping from at most 25 deg/s: the look-ahead step plus the 200 deg/s^2 deceleration (1.56 deg)
+        assert travel < 3.0, f"{j.name}: {travel:.2f} deg after the last command"
+    assert_safe(sigterm)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# SIGKILL in a private network namespace
+
+def _namespace_available() -> bool:
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return False
+    r = subprocess.run(["unshare", "-rn", "sh", "-c", "ip link set lo up multicast on && ip route add "
+                        "224.0.0.0/4 dev lo"], capture_output=True, timeout=10)
+    return r.returncode == 0
+
+
+TUNED = "[can]\nlookahead_s = 0.025\n\n[loop]\nreference_band_deg = 0.25\n"
+"""Worst case under 1°: reference band 0.25° + 25 °/s × 25 ms look-ahead = 0.875°, plus the PID's overshoot."""
+
+
+@pytest.fixture(scope="module")
+def sigkill(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, Any]]:
+    """Both runs at once, each in its own namespace: the default configuration and :data:`TUNED`."""
+    if not _namespace_available():
+        pytest.skip("no private network namespace (unshare -rn) on this machine: udp_multicast stays off")
+    tuned = tmp_path_factory.mktemp("sigkill") / "tuned.toml"
+    tuned.write_text(TUNED)
+    procs = {name: subprocess.Popen(["unshare", "-rn", sys.executable, "-m", "tests.faults.test_signals", *extra],
+                                    cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                    env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)})
+             for name, extra in (("default", []), ("tuned", ["--config", str(tuned)]))}
+    out = {}
+    for name, p in procs.items():
+        so, se = p.communicate(timeout=120)
+        lines = [ln for ln in so.splitlines() if ln.startswith("{")]
+        assert p.returncode == 0 and lines, so[-3000:] + se[-3000:]
+        out[name] = json.loads(lines[-1])
+    return out
+
+
+def _check_kill(m: dict[str, Any], bound_deg: float, min_speed_deg_s: float) -> None:
+    print("SIGKILL travel after the kill (deg):", m["travel_deg"], "speed before (deg/s):", m["speed_before_deg_s"],
+          "commanded (deg/s):", m["qd_cmd_before"])
+    assert max(abs(v) for v in m["qd_cmd_before"]) >= 0.95 * QD_MAX, "not commanded at the saturation"
+    assert max(m["speed_before_deg_s"]) > min_speed_deg_s, "no joint was moving when jamesd was killed"
+    assert m["daemon_rc"] == -signal.SIGKILL
+    for name, travel in zip([j.name for j in JOINTS], m["travel_deg"], strict=True):
+        assert travel <= bound_deg, f"{name} travelled {travel:.2f} deg after SIGKILL (bound {bound_deg} deg)"
+    assert m["settled_deg_s"] < 0.5  # and it stays put (the firmware holds its last target)
+
+
+def test_sigkill_default_configuration_travel_within_band_plus_lookahead(sigkill: dict[str, dict[str, Any]]) -> None:
+    """Defaults: the last POSITION_MOVE lies up to loop.reference_band_deg (1°) + 25 °/s × can.lookahead_s
+    (1.25°) beyond the measured angle: 2.25° worst case, plus the PID's own overshoot (0.15° allowed).
+    Measured: q0 (moving at ≈13 °/s, commanded 25 °/s: it lags at full PWM) travels 2.1–2.3°: the 1° goal is
+    NOT met with the defaults."""
+    from jamesd.config import Config
+
+    c = Config()
+    _check_kill(sigkill["default"], c.loop.reference_band_deg + QD_MAX * c.can.lookahead_s + 0.15, 10.0)
+
+
+def test_sigkill_with_25ms_lookahead_and_quarter_degree_band_travels_under_1_degree(
+        sigkill: dict[str, dict[str, Any]]) -> None:
+    """With can.lookahead_s = 0.025 and loop.reference_band_deg = 0.25 (worst case 0.875° + the PID's overshoot)
+    1° holds — but the joints then move slower (q0 ≈5 °/s instead of ≈13 °/s for the same 25 °/s command): the
+    lead of the target over the measured angle is both what a kill leaves to travel and what drives a lagging
+    joint."""
+    _check_kill(sigkill["tuned"], TRAVEL_GOAL_DEG, 2.0)
+
+
+def _inside_namespace(daemon_args: list[str]) -> dict[str, Any]:
+    """The SIGKILL scenario; runs inside the private network namespace. Returns the measurements."""
+    from jamesd.client import ArmClient
+    from jamesd.kinematics import ArmKinematics
+    from tests.zenoh_helpers import endpoint, free_port
+
+    subprocess.run(["ip", "link", "set", "lo", "up", "multicast", "on"], check=True)
+    subprocess.run(["ip", "route", "add", "224.0.0.0/4", "dev", "lo"], check=True)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    emu = subprocess.Popen([sys.executable, "-m", "jamesd.emulator.cli", "--interface", "udp_multicast",
+                            "--channel", GROUP, "--status-interval", "0.02"], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, env=env)
+    track: list[tuple[float, list[float]]] = []  # (monotonic receipt time, emulator link angles deg)
+
+    ready = threading.Event()
+
+    def read_emulator() -> None:
+        assert emu.stdout is not None
+        for line in emu.stdout:
+            if line.startswith("t="):  # the first status line: the boards are on the bus
+                ready.set()
+            if " q=[" in line:
+                q = [float(v) for v in line.split(" q=[", 1)[1].split("]", 1)[0].split(",")]
+                track.append((time.monotonic(), q))
+
+    threading.Thread(target=read_emulator, daemon=True).start()
+    if not ready.wait(60.0):
+        emu.kill()
+        raise RuntimeError("jamesd-emulator did not start:\n" + (emu.stderr.read() if emu.stderr else ""))
+    ep = endpoint(free_port())
+    daemon = subprocess.Popen([sys.executable, "-m", "jamesd.cli", "--can-interface", "udp_multicast",
+                               "--can-channel", GROUP, "--no-rt", "--no-status", "--zenoh-listen", ep, *daemon_args],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    client = ArmClient((ep,))
+    try:
+        st = client.wait_state(lambda s: s["mode"] == "active", timeout=60.0)
+        if st is None:
+            daemon.kill()
+            raise RuntimeError("jamesd did not become active on udp_multicast:\n"
+                               + (daemon.stderr.read() if daemon.stderr else ""))
+        assert client.wait_connected(5.0)
+        far = ArmKinematics().fk(np.radians([100.0, 40.0, -80.0, 20.0]))  # far from the start posture
+        client.send_target(far, seq=1)
+        fast = client.wait_state(lambda s: max(abs(v) for v in s["qd_cmd"]) >= 0.95 * QD_MAX, timeout=10.0)
+        assert fast is not None, "the joints never reached the saturation"
+        time.sleep(0.3)  # well into the motion
+        before = client.latest_state(0.1)
+        t_kill = time.monotonic()
+        daemon.send_signal(signal.SIGKILL)
+        daemon_rc = daemon.wait(5)
+        time.sleep(2.0)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        client.close()
+        emu.send_signal(signal.SIGTERM)
+        emu.wait(10)
+    t = np.array([p[0] for p in track])
+    q = np.array([p[1] for p in track])
+    k = int(np.searchsorted(t, t_kill)) - 1  # the last emulator sample before the kill
+    after = q[k:]
+    travel = np.abs(after - after[0]).max(axis=0)
+    # speed just before the kill (100 ms window) and at the end (the last 0.5 s)
+    k0 = int(np.searchsorted(t, t_kill - 0.1))
+    speed_before = np.abs(q[k] - q[k0]) / max(t[k] - t[k0], 1e-3)
+    m = int(np.searchsorted(t, t[-1] - 0.5))
+    settled = float((np.abs(q[-1] - q[m]) / max(t[-1] - t[m], 1e-3)).max())
+    return {"travel_deg": travel.round(3).tolist(), "speed_before_deg_s": speed_before.round(2).tolist(),
+            "settled_deg_s": settled, "daemon_rc": daemon_rc, "samples": len(track),
+            "qd_cmd_before": before["qd_cmd"] if before else None}
+
+
+if __name__ == "__main__":
+    print(json.dumps(_inside_namespace(sys.argv[1:])))
