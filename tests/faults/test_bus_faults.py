@@ -1,0 +1,118 @@
+"""Faults that need a third node on the bus or the emulator's physics: error frames and garbage frames from
+another node, and a stuck encoder. The daemon object runs in this process on a python-can virtual bus
+(:class:`tests.faults.conftest.InProcessDaemon`, the same wiring as ``jamesd --virtual``); an extra bus object on
+the same virtual channel injects frames, and the emulator's arm gives the true joint angles."""
+
+from __future__ import annotations
+
+import time
+
+import can
+import numpy as np
+import pytest
+
+from tests.faults.conftest import JOINTS, InProcessDaemon, Outcome, TargetStreamer, assert_safe, moving_target
+
+INJECT_S = 3.0
+INJECT_HZ = 1000.0
+
+
+def _junk(k: int) -> can.Message:
+    """The k-th injected frame: error frames, remote frames, extended IDs, wrong-length broadcasts from our
+    boards, foreign classes and unknown broadcast types, in turn."""
+    kind = k % 6
+    if kind == 0:
+        return can.Message(is_error_frame=True, arbitration_id=0x20000080, data=bytes(8))
+    if kind == 1:
+        return can.Message(arbitration_id=0x111, is_remote_frame=True, dlc=8, is_extended_id=False)
+    if kind == 2:
+        return can.Message(arbitration_id=0x1ABCDE0 + (k & 0xF), is_extended_id=True, data=b"\x01\x02")
+    if kind == 3:  # a POSITION broadcast from board 11 with 3 bytes instead of 8
+        return can.Message(arbitration_id=0x111, is_extended_id=False, data=b"\xff\x00\x7f")
+    if kind == 4:  # class 3 (analog sensors): not the arm's
+        return can.Message(arbitration_id=0x3A0 | (k & 0xF), is_extended_id=False, data=bytes([k & 0xFF] * 8))
+    return can.Message(arbitration_id=0x100 | (12 << 4) | 0xE, is_extended_id=False, data=bytes(4))
+
+
+@pytest.fixture(scope="module")
+def intruder(tmp_path_factory: pytest.TempPathFactory) -> Outcome:
+    ip = InProcessDaemon(tmp_path_factory.mktemp("intruder"), duration_s=9.0)
+    streamer = TargetStreamer(ip.client, moving_target)
+    streamer.start()
+    live: list = []
+    info: dict = {}
+    try:
+        live.extend(ip.client.states(2.0))
+        fb = ip.daemon.driver.feedback
+        before = fb.rejected
+        n, t0 = 0, time.monotonic()
+        while (now := time.monotonic()) - t0 < INJECT_S:
+            if n < (now - t0) * INJECT_HZ:
+                ip.intruder.send(_junk(n))
+                n += 1
+            else:
+                time.sleep(0.0005)
+            while (st := ip.client.poll_state()) is not None:
+                live.append(st)
+        live.extend(ip.client.states(1.0))
+        info.update(injected=n, rejected=fb.rejected - before)
+        streamer.stop()
+        rc = ip.join(30.0)
+    finally:
+        if streamer.is_alive():
+            streamer.stop()
+        ip.close()
+    out = Outcome(rc, "", "", live, ip.record)
+    out.extra.update(info)
+    return out
+
+
+def test_error_and_garbage_frames_from_another_node_are_rejected_counted_and_ridden_through(intruder: Outcome) -> None:
+    x = intruder.extra
+    assert x["injected"] > 0.5 * INJECT_HZ * INJECT_S
+    assert x["injected"] <= x["rejected"] <= x["injected"] + 5  # every injected frame rejected and counted
+    assert intruder.rc == 0
+    states = intruder.states
+    assert all(s["mode"] == "active" and not s["faults"] for s in states)
+    tail = [s for s in intruder.live[-150:] if s["target"] is not None]  # the last 1.5 s with the target moving
+    assert np.ptp(np.array([s["x"] for s in tail]), axis=0).max() > 0.01  # still following it
+    assert_safe(intruder)
+
+
+FREEZE_AT = 4.0
+
+
+@pytest.fixture(scope="module")
+def stuck(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    ip = InProcessDaemon(tmp_path_factory.mktemp("stuck"), duration_s=8.0, faults=f"stuck=q0@{FREEZE_AT}")
+    streamer = TargetStreamer(ip.client, moving_target)
+    streamer.start()
+    track = []
+    try:
+        while ip.thread.is_alive():
+            track.append((ip.daemon.emulator.now_s, ip.true_q_deg(), ip.daemon.mode.value))
+            time.sleep(0.01)
+    finally:
+        streamer.stop()
+        ip.close()
+    return {"track": track, "status": ip.status, "faults": list(ip.daemon.faults)}
+
+
+@pytest.mark.xfail(strict=True, reason="no stall/following-error watchdog yet: with q0's encoder frozen the board's "
+                   "PID runs the joint at full PWM (measured ~120 deg/s, to -32 deg, Table I min -10) and jamesd sees "
+                   "nothing (docs/safety.md, fault matrix: stuck encoder)")
+def test_stuck_encoder_stops_the_arm_before_the_joint_runs_away(stuck: dict) -> None:
+    j = JOINTS[0]
+    after = [(t, q[0]) for t, q, _m in stuck["track"] if t >= FREEZE_AT]
+    assert after, "the freeze never happened"
+    q0 = np.array([q for _t, q in after])
+    assert stuck["status"] == 3 and stuck["faults"], "no fault raised for the frozen encoder"
+    assert np.abs(q0 - q0[0]).max() <= 5.0, f"q0 ran {np.abs(q0 - q0[0]).max():.1f} deg after the freeze"
+    assert j.q_min - 0.5 <= q0.min() and q0.max() <= j.q_max + 0.5
+
+
+def test_stuck_encoder_scenario_really_freezes_the_reading(stuck: dict) -> None:
+    """The injection itself (so that the xfail above fails for the right reason): the true q0 moves on while the
+    daemon's reading of it stays frozen."""
+    after = [(q[0]) for t, q, _m in stuck["track"] if t >= FREEZE_AT + 0.5]
+    assert np.ptp(after) > 5.0
