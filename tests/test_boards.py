@@ -17,10 +17,10 @@ import can
 import numpy as np
 import pytest
 
-from jamesd.can.boards import BoardDriver, BoardError, commands_sent
+from jamesd.can.boards import BoardDriver, BoardError, commands_sent, replan_speed_factor
 from jamesd.can.bus import CanBus
 from jamesd.can.protocol import Codec, Command
-from jamesd.config import CanConfig, RobotConfig
+from jamesd.config import CanConfig, LoopConfig, RobotConfig
 
 _channels = itertools.count()
 
@@ -238,9 +238,11 @@ def test_g1_bring_up_command_stop_exact_frame_sequence(channel: str, peer_factor
     assert driver.command(qdot, q, now=10.01) == 4
     got = _wait_log(peer, n_before + 4)[n_before:]
     look = 0.05
+    r = replan_speed_factor(LoopConfig().period_ms * 1e-3, look)  # the default command period
+    assert 0.6 < r < 0.65
     for (aid, data), j, qi, vi, t0 in zip(got, robot.joints, q, qdot, ticks, strict=True):
         target = j.ticks(math.degrees(qi + vi * look))
-        speed_ticks = max(abs(math.degrees(vi)) * j.encoder, abs(target - t0) / look)
+        speed_ticks = r * max(abs(math.degrees(vi)) * j.encoder, abs(target - t0) / look)
         lo, hi = sorted((j.ticks(j.q_min), j.ticks(j.q_max)))
         assert lo <= target <= hi
         assert aid == {11: 0x00B, 12: 0x00C}[j.board]
@@ -420,3 +422,39 @@ def test_probe_names_a_silent_board(channel: str, peer_factory, capsys) -> None:
     peer_factory(gen="g1", silent=(11,))
     assert probe.main(["--can-interface", "virtual", "--can-channel", channel, "--seconds", "0"]) == 1
     assert "board 11 did not answer bootloader discovery" in capsys.readouterr().err
+
+
+def test_replan_speed_factor() -> None:
+    """r(τ) = (18 − 32τ + 15τ²)/(30(1 − τ)²) at the plan length t_f with T_look = r·t_f (docstring numbers)."""
+    r10 = replan_speed_factor(0.010, 0.050)
+    assert r10 == pytest.approx(0.6195, abs=2e-4)
+    tau = 1.0 / 8.07  # t_f = 80.7 ms: T_look = r·t_f
+    assert (18 - 32 * tau + 15 * tau * tau) / (30 * (1 - tau) ** 2) * 0.0807 == pytest.approx(0.050, abs=1e-4)
+    assert replan_speed_factor(0.005, 0.05) < r10 < replan_speed_factor(0.020, 0.05) < 0.7
+    assert replan_speed_factor(1e-5, 0.05) == pytest.approx(0.6, abs=1e-3)  # plans much longer than a period
+    assert replan_speed_factor(0.020, 0.020) == pytest.approx(0.875)  # T_look < 1.46 periods: shortest steady plan
+    for bad in ((0.0, 0.05), (0.01, -1.0), (math.nan, 0.05), (0.01, math.inf)):
+        with pytest.raises(ValueError):
+            replan_speed_factor(*bad)
+
+
+def test_set_command_period_sets_the_speed_factor(channel: str, peer_factory) -> None:
+    """The POSITION_MOVE speed field is r(period)·|qdot| in wire units (10 ticks/s), r from set_command_period."""
+    peer = peer_factory()
+    driver, bus = _driver(channel)
+    driver.bring_up()
+    q = driver.feedback.q.copy()  # the reference at the measured angle: the catch-up term equals |qdot|
+    qdot = np.radians([10.0, 0.0, 0.0, 0.0])
+    j0 = RobotConfig().joints[0]
+    for period in (0.005, 0.020):
+        driver.set_command_period(period)
+        n_before = len(peer.log)
+        assert driver.command(qdot, q, now=1.0) == 4
+        aid, data = _wait_log(peer, n_before + 4)[n_before]
+        assert aid == 0x00B and data[0] == 27
+        want = replan_speed_factor(period, driver.cfg.lookahead_s) * 10.0 * j0.encoder / 10.0
+        assert struct.unpack_from("<h", data, 5)[0] == round(want)
+    with pytest.raises(ValueError):
+        driver.set_command_period(0.0)
+    driver.close()
+    bus.close()

@@ -21,9 +21,10 @@ Bring-up, in this order (``docs/safety.md`` explains the choices):
    POSITION broadcast of every board awaited.
 3. **enable**: G1 ENABLE_PWM_PAD then CONTROLLER_RUN; G2 SET_CONTROL_MODE; GET_CONTROL_MODE checked.
 
-Per tick, position streaming sends POSITION_MOVE to ``q + qdot·T_look`` with the matching speed; velocity mode
-sends VELOCITY_MOVE. The default (``command_mode = auto``) is position streaming on G1, which has no velocity
-watchdog, and velocity on G2 (SET_VEL_TIMEOUT armed). The driver reads no clock in :meth:`poll` and
+Per tick, position streaming sends POSITION_MOVE to ``q + qdot·T_look`` at the speed that keeps the boards'
+re-planned minimum-jerk trajectory moving at ``qdot`` (:func:`replan_speed_factor`); velocity mode sends
+VELOCITY_MOVE. The default (``command_mode = auto``) is position streaming on G1, which has no velocity watchdog,
+and velocity on G2 (SET_VEL_TIMEOUT armed). The driver reads no clock in :meth:`poll` and
 :meth:`command`: the caller passes ``now``, so feedback ages are deterministic in tests.
 """
 
@@ -55,9 +56,9 @@ from jamesd.can.protocol import (
     velocity_move_velocity,
 )
 from jamesd.can.tables import ProtocolTables, load_tables
-from jamesd.config import CanConfig, RobotConfig
+from jamesd.config import CanConfig, LoopConfig, RobotConfig
 
-__all__ = ["BoardDriver", "BoardError", "BoardInfo", "Feedback", "commands_sent"]
+__all__ = ["BoardDriver", "BoardError", "BoardInfo", "Feedback", "commands_sent", "replan_speed_factor"]
 
 # (setter, getter, value) of one joint's configuration, in the order sent; TLIM last (it releases the output)
 _CONFIG_STEPS: tuple[tuple[str, str, str], ...] = (
@@ -78,6 +79,57 @@ payload byte above the lowest moves the reading by ≥ 19° (256 ticks × 1/enco
 implausible leaves the board's position feedback stale, so the staleness watchdog stops the arm."""
 _FEEDBACK_BROADCASTS = ("POSITION", "PID_VAL", "STATUS", "VELOCITY")
 _G1_BOARD_TYPE_2DC = 2
+
+
+def _replan_ratio(tau: float) -> float:
+    """(distance to the target / duration) / initial velocity of a minimum-jerk re-plan that, started with velocity
+    c and zero acceleration, still moves at c at the normalised time ``tau`` (= period / duration)."""
+    return (18.0 - 32.0 * tau + 15.0 * tau * tau) / (30.0 * (1.0 - tau) ** 2)
+
+
+_TAU_MIN_DISTANCE = 0.6  # tau at which look = ratio(tau)·duration is smallest (≈ 1.46 periods); smooth branch below
+
+
+def replan_speed_factor(period_s: float, lookahead_s: float) -> float:
+    """The POSITION_MOVE speed per commanded joint speed that makes streamed minimum-jerk re-plans move steadily.
+
+    The firmware re-plans a minimum-jerk trajectory from its current desired position, with the current velocity
+    carried over and zero acceleration, to the target, lasting ``|target − desired| / speed``, at every
+    POSITION_MOVE (facts §4). Streamed every ``period_s`` to ``q + qdot·T_look``, it moves at ``qdot`` without
+    ripple only if each plan still has velocity ``qdot`` when the next one starts. That holds when the plan
+    lasts ``t_f`` with ``T_look = r(period/t_f)·t_f`` (the board's desired then coincides with ``q``) and the speed
+    field is ``r·|qdot|``, where ``r(τ) = (18 − 32τ + 15τ²) / (30(1 − τ)²)`` (0.6 for plans much longer than a
+    period). For 10 ms and T_look = 50 ms: r = 0.620, t_f = 81 ms.
+
+    A speed of ``|qdot|`` instead (r = 1) lets the desired run ahead until each plan ends within its own period:
+    the boards then stop and restart every tick (desired velocity 0 → 1.8·qdot → 0) and the target leads the
+    reference by ≈ T_look − period, which amplifies velocity changes (×2.9 at 11 Hz) into the joints' servo
+    resonance (docs/operation.md).
+
+    Args:
+        period_s: the interval between POSITION_MOVE commands (s), the daemon's loop period.
+        lookahead_s: ``T_look`` (s).
+
+    Returns:
+        r, dimensionless; when ``lookahead_s`` is shorter than ≈ 1.46 periods (no steady solution), the value at
+        the shortest steady plan.
+
+    Raises:
+        ValueError: a non-positive or non-finite period or look-ahead.
+    """
+    if not (math.isfinite(period_s) and period_s > 0 and math.isfinite(lookahead_s) and lookahead_s > 0):
+        raise ValueError(f"period and look-ahead must be > 0 s, not {period_s} and {lookahead_s}")
+    lo = period_s / _TAU_MIN_DISTANCE  # shortest steady plan; look(t_f) = r(period/t_f)·t_f grows from here
+    if _replan_ratio(_TAU_MIN_DISTANCE) * lo >= lookahead_s:
+        return _replan_ratio(_TAU_MIN_DISTANCE)
+    hi = max(2.0 * lo, 2.0 * lookahead_s / 0.6)
+    for _ in range(60):  # bisection on t_f (s): to well below a microsecond
+        mid = 0.5 * (lo + hi)
+        if _replan_ratio(period_s / mid) * mid > lookahead_s:
+            hi = mid
+        else:
+            lo = mid
+    return _replan_ratio(period_s / (0.5 * (lo + hi)))
 
 
 def commands_sent(generation: str) -> frozenset[str]:
@@ -210,6 +262,8 @@ class BoardDriver:
         self.bad_commands = 0
         self.last_command_time = -math.inf
         self._speed_cap = [math.inf] * n  # POSITION_MOVE speed ceiling per joint (ticks/s), set_speed_limit()
+        # POSITION_MOVE speed per joint speed for the loop period (set_command_period)
+        self._replan_gain = replan_speed_factor(LoopConfig().period_ms * 1e-3, can_cfg.lookahead_s)
         self._probe = Codec("g2", robot.pc_address, boards=self.boards, tables=self.tables)
         self.codec = self._probe
         self._replies: dict[tuple[int, int], Reply] = {}
@@ -380,8 +434,9 @@ class BoardDriver:
     def command(self, qdot: np.ndarray, q: np.ndarray, now: float) -> int:
         """Send each joint's command: ``q`` (model rad) and ``qdot`` (rad/s), already limited by the safety layer.
 
-        Position streaming: POSITION_MOVE to ``q + qdot·T_look`` at ``max(|qdot|, |target − measured|/T_look)``
-        (capped by :meth:`set_speed_limit`);
+        Position streaming: POSITION_MOVE to ``q + qdot·T_look`` at ``r·max(|qdot|, |target − measured|/T_look)``
+        (the joint speed capped by :meth:`set_speed_limit`; ``r`` from :func:`replan_speed_factor` for the period of
+        :meth:`set_command_period`);
         velocity mode: VELOCITY_MOVE ``qdot``. A non-finite joint value holds that joint (counted in
         :attr:`bad_commands`). Returns the number of frames the bus accepted.
         """
@@ -396,6 +451,7 @@ class BoardDriver:
         send = self.bus.send
         position = self.mode == "position"
         cap = self._speed_cap
+        gain = self._replan_gain
         for i, (board, ch) in enumerate(self._targets):
             qi, vi = float(q[i]), float(qdot[i])
             if not (math.isfinite(qi) and math.isfinite(vi)):
@@ -404,7 +460,7 @@ class BoardDriver:
             if position:
                 target = a[i] * (qi + vi * look) + b[i]
                 target = lo[i] if target < lo[i] else (hi[i] if target > hi[i] else target)
-                speed = min(max(abs(vi * a[i]), abs(target - measured[i]) / look), cap[i])
+                speed = gain * min(max(abs(vi * a[i]), abs(target - measured[i]) / look), cap[i])
                 msg = codec.position_move(board, ch, target, position_move_speed(speed))
             else:
                 msg = codec.velocity_move(board, ch, velocity_move_velocity(vi * a[i], shift), self._acc_wire[i])
@@ -416,8 +472,16 @@ class BoardDriver:
         """Never send a POSITION_MOVE speed above ``qd_max_rad_s`` (rad/s, e.g. the safety saturation) on any joint.
 
         Without it the catch-up term ``|target − measured|/T_look`` can exceed the saturation when the arm lags.
+        The limit is on the joint speed the streamed trajectories move at (the field is ``r`` times it).
         """
         self._speed_cap = [abs(qd_max_rad_s * ai) for ai in self._a]
+
+    def set_command_period(self, period_s: float) -> None:
+        """The interval between :meth:`command` calls (s, the loop period; default ``LoopConfig.period_ms``).
+
+        Sets the POSITION_MOVE speed factor ``r`` (:func:`replan_speed_factor`). Raises ValueError if not > 0.
+        """
+        self._replan_gain = replan_speed_factor(period_s, self.cfg.lookahead_s)
 
     def halt(self) -> None:
         """Zero velocity on every joint, staying enabled (G1 VELOCITY_MOVE 0, G2 STOP_TRAJECTORY)."""
