@@ -218,6 +218,7 @@ class Daemon:
                          if self.opts.virtual else f"CAN {can_cfg.interface}:{can_cfg.channel}")
         self.driver = BoardDriver(self.bus, cfg.robot, can_cfg)
         self.driver.set_speed_limit(self.safety.qd_max)  # the wire never asks for more than the saturation
+        self.driver.set_command_period(self.period_s)  # POSITION_MOVE speeds that match the re-plan rate
         try:
             with self._emulator_running():
                 info = self.driver.fingerprint()
