@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from test_firmware import ROBOT, TABLES, Pc
 
+from jamesd.can.boards import BoardDriver
+from jamesd.can.bus import CanBus
 from jamesd.config import Config
 from jamesd.emulator import cli
 from jamesd.emulator.arm import ArmPhysics, MotorModel
@@ -506,3 +508,118 @@ def test_armature_is_the_reflected_rotor_net_of_the_drive_frame() -> None:
     armature = [float(arm.model.dof_armature[v]) for v in arm._vadr]
     assert armature[0] == pytest.approx(max(0.0, m.armature(ROBOT.joints[0]) - 0.01))
     assert armature[1:] == pytest.approx([m.armature(j) for j in ROBOT.joints[1:]])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Position streaming on the emulated arm: the driver's POSITION_MOVE stream against the firmware's re-planning
+
+
+def _streaming_rig() -> tuple[Config, Emulator, BoardDriver, CanBus, can.BusABC]:
+    """Emulated G1 boards and the board driver on one virtual channel, brought up (real time), then co-simulated."""
+    cfg = Config()
+    channel = f"emu-stream-{next(_channels)}"
+    pc = CanBus(can.Bus(interface="virtual", channel=channel))
+    ebus = can.Bus(interface="virtual", channel=channel)
+    emu = Emulator(cfg, ebus)
+    stop = threading.Event()
+    th = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    th.start()
+    drv = BoardDriver(pc, cfg.robot, cfg.can)
+    try:
+        drv.bring_up()
+    finally:
+        stop.set()
+        th.join(timeout=5)
+    period = cfg.loop.period_ms * 1e-3
+    drv.set_speed_limit(math.radians(cfg.safety.qd_max_deg_s))
+    drv.set_command_period(period)
+    return cfg, emu, drv, pc, ebus
+
+
+def _advance_reference(q_ref: np.ndarray, qdot: np.ndarray, q: np.ndarray, cfg: Config) -> None:
+    """The daemon's joint reference: + qdot·period, kept within loop.reference_band_deg of the measured q."""
+    band = math.radians(cfg.loop.reference_band_deg)
+    q_ref += qdot * cfg.loop.period_ms * 1e-3
+    np.clip(q_ref, q - band, q + band, out=q_ref)
+
+
+def test_streamed_position_moves_keep_the_boards_trajectory_moving() -> None:
+    """A constant −15 °/s on q0: the board's desired position moves at 15 °/s every millisecond.
+
+    The firmware re-plans a minimum-jerk trajectory (velocity carried over) at each POSITION_MOVE; with a speed
+    field of |qdot| each plan ended within its 10 ms tick and the desired ran 0 → 27 → 0 °/s every tick.
+    """
+    cfg, emu, drv, pc, ebus = _streaming_rig()
+    try:
+        j0 = cfg.robot.joints[0]
+        axis = emu.board(j0.board).axes[j0.channel]
+        period = cfg.loop.period_ms * 1e-3
+        ms_per_tick = round(cfg.loop.period_ms)
+        now = 0.0
+        fb = drv.poll(now)
+        q_ref = np.array(fb.q, dtype=float)
+        qdot = np.radians([-15.0, 0.0, 0.0, 0.0])
+        rates = []  # desired velocity per ms (model deg/s) but the 1st after each command (the re-plan step)
+        start = None
+        for k in range(80):
+            drv.command(qdot, q_ref, now)
+            _advance_reference(q_ref, qdot, np.asarray(fb.q), cfg)
+            if k == 30:
+                start = axis.desired
+            previous = axis.desired
+            for m in range(ms_per_tick):
+                emu.advance(0.001)
+                if k >= 30 and m >= 1:
+                    rates.append((axis.desired - previous) * 1000.0 / j0.encoder * j0.sign)
+                previous = axis.desired
+            now += period
+            fb = drv.poll(now)
+        assert start is not None
+        mean = (axis.desired - start) / j0.encoder * j0.sign / (50 * period)  # over the last 50 ticks
+        assert mean == pytest.approx(-15.0, abs=0.3)
+        r = np.array(rates) / np.mean(rates)  # the re-plan step holds still for 1 ms: the others are 10/9 faster
+        assert r.min() > 0.9 and r.max() < 1.1
+    finally:
+        pc.bus.shutdown()
+        ebus.shutdown()
+
+
+def test_q0_descent_under_the_clik_gain_has_no_chatter() -> None:
+    """q0 descends 20° (gravity assisting) under a joint-space loop with the CLIK's proportional gain.
+
+    The loop is the daemon's, reduced to one joint: qdot = qd_des' + k_p·(q_des − q), saturated at ±25 °/s, with
+    the joint reference and the POSITION_MOVE stream. Measured (POSITION broadcasts, per 10 ms tick) the joint
+    stays within the saturation and moves smoothly; before, the stream's lead excited q0's 11 Hz servo
+    resonance and the measured speed chattered between 0 and −58 °/s at tick rate.
+    """
+    cfg, emu, drv, pc, ebus = _streaming_rig()
+    try:
+        period = cfg.loop.period_ms * 1e-3
+        kp = cfg.clik.ke * cfg.clik.tau_e  # 1/s
+        qd_max = math.radians(cfg.safety.qd_max_deg_s)
+        now = 0.0
+        fb = drv.poll(now)
+        q_start = np.array(fb.q, dtype=float)
+        q_ref = q_start.copy()
+        dist, duration = math.radians(-20.0), 2.0
+        q0 = []
+        for k in range(round((duration + 0.3) / period)):
+            s = min(k * period / duration, 1.0)
+            q_des = q_start.copy()
+            q_des[0] += dist * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)
+            ff = np.zeros(4)
+            ff[0] = dist / duration * (30 * s ** 2 - 60 * s ** 3 + 30 * s ** 4)
+            qdot = np.clip(ff + kp * (q_des - np.asarray(fb.q)), -qd_max, qd_max)
+            drv.command(qdot, q_ref, now)
+            _advance_reference(q_ref, qdot, np.asarray(fb.q), cfg)
+            emu.advance(period)
+            now += period
+            fb = drv.poll(now)
+            q0.append(float(fb.q[0]))
+        qd = np.degrees(np.diff(q0)) / period
+        assert math.degrees(q0[-1] - q_start[0]) == pytest.approx(-20.0, abs=0.5)
+        assert np.abs(qd).max() <= cfg.safety.qd_max_deg_s + 2.5
+        assert np.abs(np.diff(qd)).mean() < 1.0  # deg/s per tick
+    finally:
+        pc.bus.shutdown()
+        ebus.shutdown()
