@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         if (start.N, start.nu) != (preset.N, preset.nu):
             ap.error(f"--init {args.init}: N={start.N}, nu={start.nu} but the preset has N={preset.N}, nu={preset.nu}")
         init = erim.pack(start)
-        extra["init"] = {"file": str(args.init), "samples": int(start.meta.get("samples", 0))}
+        extra["init"] = {"file": str(args.init), "samples": int(start.meta.get("samples", 0)), "meta": start.meta}
     try:
         if args.snapshot:
             result = erim.snapshot(preset, cfg, args.checkpoint, init)
