@@ -17,7 +17,7 @@ import can
 import numpy as np
 import pytest
 
-from jamesd.can.boards import BoardDriver, BoardError, commands_sent, replan_speed_factor
+from jamesd.can.boards import CREEP_SPEED_DEG_S, BoardDriver, BoardError, commands_sent, replan_speed_factor
 from jamesd.can.bus import CanBus
 from jamesd.can.protocol import Codec, Command
 from jamesd.config import CanConfig, LoopConfig, RobotConfig
@@ -233,7 +233,7 @@ def test_g1_bring_up_command_stop_exact_frame_sequence(channel: str, peer_factor
 
     # one tick of position streaming: POSITION_MOVE to q + qdot*T_look at the matching speed
     q = np.array(want_q) + np.radians([1.0, -1.0, 0.5, 0.0])
-    qdot = np.radians([10.0, -5.0, 25.0, 0.0])
+    qdot = np.radians([10.0, -5.0, 25.0, 0.0])  # j3 at rest: factor 1
     n_before = len(peer.log)
     assert driver.command(qdot, q, now=10.01) == 4
     got = _wait_log(peer, n_before + 4)[n_before:]
@@ -242,7 +242,8 @@ def test_g1_bring_up_command_stop_exact_frame_sequence(channel: str, peer_factor
     assert 0.6 < r < 0.65
     for (aid, data), j, qi, vi, t0 in zip(got, robot.joints, q, qdot, ticks, strict=True):
         target = j.ticks(math.degrees(qi + vi * look))
-        speed_ticks = r * max(abs(math.degrees(vi)) * j.encoder, abs(target - t0) / look)
+        creep = min(1.0, abs(math.degrees(vi)) / CREEP_SPEED_DEG_S)  # below it the factor blends to 1 at rest
+        speed_ticks = (r + (1 - r) * (1 - creep)) * max(abs(math.degrees(vi)) * j.encoder, abs(target - t0) / look)
         lo, hi = sorted((j.ticks(j.q_min), j.ticks(j.q_max)))
         assert lo <= target <= hi
         assert aid == {11: 0x00B, 12: 0x00C}[j.board]

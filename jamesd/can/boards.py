@@ -77,6 +77,13 @@ POSITION_JUMP_DEG = 2.0
 rejected: consecutive broadcasts are 5 ms apart, and 2° in 5 ms is 400 °/s, far beyond the arm. A corrupted
 payload byte above the lowest moves the reading by ≥ 19° (256 ticks × 1/encoder). A reading that stays
 implausible leaves the board's position feedback stale, so the staleness watchdog stops the arm."""
+CREEP_SPEED_DEG_S = 2.0
+"""Below this commanded joint speed (deg/s) the POSITION_MOVE speed factor blends from r
+(:func:`replan_speed_factor`) to 1 at rest: plans that end within a tick let the board's desired follow the
+catch-up term at once while friction holds a creeping joint; with r there the PID integral wound up longer and
+the stick-slip hunting at holds doubled (emulated arm, docs/operation.md). At these speeds the lead and ripple
+that r removes are a few hundredths of a degree."""
+_INV_CREEP_RAD_S = 1.0 / math.radians(CREEP_SPEED_DEG_S)
 _FEEDBACK_BROADCASTS = ("POSITION", "PID_VAL", "STATUS", "VELOCITY")
 _G1_BOARD_TYPE_2DC = 2
 
@@ -436,7 +443,7 @@ class BoardDriver:
 
         Position streaming: POSITION_MOVE to ``q + qdot·T_look`` at ``r·max(|qdot|, |target − measured|/T_look)``
         (the joint speed capped by :meth:`set_speed_limit`; ``r`` from :func:`replan_speed_factor` for the period of
-        :meth:`set_command_period`);
+        :meth:`set_command_period`, blended to 1 below :data:`CREEP_SPEED_DEG_S`);
         velocity mode: VELOCITY_MOVE ``qdot``. A non-finite joint value holds that joint (counted in
         :attr:`bad_commands`). Returns the number of frames the bus accepted.
         """
@@ -452,6 +459,7 @@ class BoardDriver:
         position = self.mode == "position"
         cap = self._speed_cap
         gain = self._replan_gain
+        inv_creep = _INV_CREEP_RAD_S
         for i, (board, ch) in enumerate(self._targets):
             qi, vi = float(q[i]), float(qdot[i])
             if not (math.isfinite(qi) and math.isfinite(vi)):
@@ -460,7 +468,9 @@ class BoardDriver:
             if position:
                 target = a[i] * (qi + vi * look) + b[i]
                 target = lo[i] if target < lo[i] else (hi[i] if target > hi[i] else target)
-                speed = gain * min(max(abs(vi * a[i]), abs(target - measured[i]) / look), cap[i])
+                speed = min(max(abs(vi * a[i]), abs(target - measured[i]) / look), cap[i])
+                creep = abs(vi) * inv_creep  # r from CREEP_SPEED_DEG_S on, 1 at rest
+                speed *= gain if creep >= 1.0 else gain + (1.0 - gain) * (1.0 - creep)
                 msg = codec.position_move(board, ch, target, position_move_speed(speed))
             else:
                 msg = codec.velocity_move(board, ch, velocity_move_velocity(vi * a[i], shift), self._acc_wire[i])
