@@ -117,7 +117,7 @@ class Mu0:
         self._Ka = np.ascontiguousarray(2.0 * np.hstack([net.K[0] / net.in_scale, net.k[0][:, None]]))
         # C_aug [3, ν+1] = [2 C_0 | b_0 − C_0 1] acts on [σ(2 a1), 1]: C_0 tanh(a1) + b_0.
         self._Ca = np.ascontiguousarray(np.hstack([2.0 * net.C[0], (net.b[0] - net.C[0].sum(axis=1))[:, None]]))
-        self._U = float(net.U)
+        self._U = np.full(NU, float(net.U))  # an array operand: cheaper than a Python scalar per call
         self.xi = np.zeros(NX + 1)  # input buffer [ξ, 1]: write ξ into xi[:6] (or use __call__)
         self.xi[NX] = 1.0
         self._h = np.zeros(nu + 1)
