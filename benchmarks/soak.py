@@ -7,8 +7,8 @@
 The daemon runs as the user runs it (`python -m jamesd.cli --virtual --record DIR`, Zenoh on a free loopback port,
 multicast scouting off) and stops itself with ``--duration``. This process publishes a target moving on a
 Lissajous path around a reachable point (±4 cm, periods 7 s and 11 s) at 30 Hz through :class:`jamesd.client.ArmClient`,
-samples the daemon's resident memory (VmRSS from /proc) every ``--rss-interval`` seconds until one second before
-its ``--duration`` ends (not the shutdown), and afterwards reads the
+samples the daemon's resident memory (VmRSS from /proc) every ``--rss-interval`` seconds until three seconds before
+its ``--duration`` ends (not the shutdown: +8 MiB while stopping), and afterwards reads the
 recording: every tick's state (lateness, skipped periods, overruns, tracking error, faults) and the CAN log
 (frames sent and received; the received ones decoded again with jamesd's codec to count the rejected ones).
 
@@ -163,7 +163,7 @@ def soak(minutes: float, rt: bool, rss_interval: float, rate_hz: float, firmware
     err = np.array([s["err"] for s in states if s["err"] is not None])
     last = states[-1]
     qd_cmd = np.abs(np.array([s["qd_cmd"] for s in states])).max()
-    rss = [x for x in rss if x[0] < duration - 1.0]  # not the shutdown (stop, close, recorder flush)
+    rss = [x for x in rss if x[0] < duration - 3.0]  # not the shutdown (stop, close, recorder flush)
     t = np.array([x[0] for x in rss])
     r = np.array([x[1] for x in rss], dtype=float)
     post = t >= min(WARMUP_S, 0.5 * t[-1] if len(t) else 0.0)
