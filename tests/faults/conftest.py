@@ -6,10 +6,14 @@ faults through ``--emulator-faults``), publishes a target moving on a small circ
 :func:`assert_safe` checks, from the recorded state stream (every tick) and from the recorded CAN log decoded
 independently of jamesd's codec (tests/e2e_helpers.py), that no joint was commanded beyond ±25 °/s or outside its
 limits and that no joint moved faster than the saturation (plus the boards' tracking overshoot) or left its range.
+
+:class:`InProcessDaemon` runs the :class:`jamesd.daemon.Daemon` object in a thread of the test process instead,
+wired as ``--virtual`` wires it, for faults that need a third node on the virtual bus or the emulator's physics.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 import time
@@ -42,6 +46,7 @@ QD_MAX = CFG.safety.qd_max_deg_s
 LIMIT_TOL_DEG = 0.5
 """Measured joint angles may exceed Table I by this much (deg): the firmware clamps its desired position at the
 limit, the PID's own overshoot is allowed."""
+_channels = itertools.count()  # distinct virtual channels for in-process daemons
 MEASURED_SPEED_FACTOR = 1.25
 """Measured joint speeds over 100 ms windows may exceed the saturation by the boards' PID tracking overshoot.
 The commands never exceed it (checked exactly, state stream and wire). The joints' own motion overshoots it
@@ -238,7 +243,6 @@ class InProcessDaemon:
 
     def __init__(self, tmp: Path, duration_s: float, faults: str | None = None) -> None:
         import dataclasses
-        import itertools
 
         import can
 
@@ -265,7 +269,6 @@ class InProcessDaemon:
             time.sleep(0.02)
         assert self.daemon.mode.value == "active"
         assert self.client.wait_connected(5.0)
-        del itertools
 
     def _run(self) -> None:
         self.status = self.daemon.run()
@@ -287,5 +290,3 @@ class InProcessDaemon:
         self.client.close()
         self.intruder.shutdown()
 
-
-_channels = __import__("itertools").count()
