@@ -29,8 +29,9 @@ from scipy.special import expit as _expit  # logistic σ(x) = 1 / (1 + e^{-x}), 
 
 from jamesd.planner.problem import NU, NX, Preset
 
-#: The shipped weights directory (repository root ``weights/``).
-WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "weights"
+#: The shipped weights directory: ``jamesd/weights`` is the repository's ``weights/`` (a link in the source tree,
+#: a copy inside a built wheel), so the default is found by editable and regular installs alike.
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 #: The daemon's default planner (the ``reach`` preset).
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "reach_rh.npz"
 
