@@ -20,7 +20,10 @@ from jamesd.messages import MessageError, encode_target
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``jamesd-target``."""
     ap = argparse.ArgumentParser(prog="jamesd-target", description=__doc__.split("\n\n")[0])
-    ap.add_argument("xyz", nargs=3, type=float, metavar=("X", "Y", "Z"), help="target position, metres")
+    # three positionals, not nargs=3 with a tuple metavar: that crashes --help on Python 3.11's argparse
+    ap.add_argument("x", type=float, help="target x, metres (arm base frame)")
+    ap.add_argument("y", type=float, help="target y, metres")
+    ap.add_argument("z", type=float, help="target z, metres")
     ap.add_argument("--repeat", type=float, metavar="HZ", default=0.0, help="republish at HZ until stopped")
     ap.add_argument("--count", type=int, default=0, help="with --repeat: stop after N messages")
     ap.add_argument("--duration", type=float, default=0.0, help="with --repeat: stop after S seconds")
@@ -36,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     args = build_parser().parse_args(argv)
     try:
-        encode_target(args.xyz)
+        encode_target([args.x, args.y, args.z])
     except MessageError as exc:
         print(f"jamesd-target: invalid target: {exc}", file=sys.stderr)
         return 2
@@ -50,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
                   f" within {args.wait:g} s", file=sys.stderr)
             return 1
         if not args.repeat:
-            seq = arm.send_target(args.xyz)
-            print(f"sent target {args.xyz} m (seq {seq})")
+            seq = arm.send_target([args.x, args.y, args.z])
+            print(f"sent target {[args.x, args.y, args.z]} m (seq {seq})")
             return 0
         stop = False
 
@@ -65,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         n = 0
         while not stop:
-            arm.send_target(args.xyz)
+            arm.send_target([args.x, args.y, args.z])
             n += 1
             if (args.count and n >= args.count) or (args.duration and time.monotonic() - t0 >= args.duration):
                 break
