@@ -112,13 +112,12 @@ def test_paper_preset_mostly_brakes_along_x() -> None:
     assert mz.closure[3.0] > 0.7
 
 
-def test_shipped_reach_weights_reach_the_target() -> None:
-    """The trained μ_0 of weights/reach_rh.npz (the daemon's default) in its own closed loop: a still target 0.30 m
-    away is within 1 cm by 3.0 s with ≤ 1 cm overshoot, and the hand ends near it.
+def test_shipped_reach_weights_meet_the_reach_spec() -> None:
+    """The trained μ_0 of weights/reach_rh.npz (the daemon's default) in its own closed loop meets the issue's goal:
+    a still target 0.30 m away is within 1 cm by 2.5 s with ≤ 1 cm overshoot, and the hand ends within 2 mm of it.
 
-    The issue's goal is 2.5 s: exact MPC of the preset meets it (2.2–2.3 s, test above); the shipped network is
-    slower (2.5–2.9 s: it smooths the law's sharp accelerate/brake switches), so this guards the shipped file at
-    3.0 s. Tighten to 2.5 s when a retrained file meets it."""
+    The shipped file takes 2.18–2.34 s over these directions (overshoot < 1 mm, final error < 0.6 mm after 4 s);
+    exact MPC of the preset takes 2.2–2.3 s (test above)."""
     from jamesd.planner import network
     from jamesd.planner.exact import policy_closed_loop
 
@@ -135,6 +134,6 @@ def test_shipped_reach_weights_reach_the_target() -> None:
     cl = policy_closed_loop(lambda x: net.mu(0, x), xi0, 200, p)
     for b in range(len(D)):
         m = reach_metrics(cl.xi[b], cl.u[b], p.dt)
-        assert m.time_within_s <= 3.0, (D[b], m)
+        assert m.time_within_s <= 2.5, (D[b], m)
         assert m.overshoot_m <= 0.01, (D[b], m)
-        assert m.final_error_m <= 0.01, (D[b], m)
+        assert m.final_error_m <= 0.002, (D[b], m)
