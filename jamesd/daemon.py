@@ -499,6 +499,11 @@ class Daemon:
                 names = [n for bit, n in AXIS_FAULT_BITS if bits & bit] or [f"0x{bits:02X}"]
                 j = self.cfg.robot.joints[i]
                 return f"board {j.board} axis {j.channel} ({j.name}): fault {'+'.join(names)}"
+        if fb.stalled.any():
+            i = int(np.flatnonzero(fb.stalled)[0])
+            j = self.cfg.robot.joints[i]
+            return (f"board {j.board} axis {j.channel} ({j.name}): stalled, PID output at full PWM without the "
+                    "encoder moving (stuck encoder or blocked joint)")
         for k, b in enumerate(fb.boards):
             if int(fb.can_status[k]) & CAN_BUS_OFF:
                 return f"board {b}: CAN bus-off"

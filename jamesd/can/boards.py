@@ -84,6 +84,13 @@ catch-up term at once while friction holds a creeping joint; with r there the PI
 the stick-slip hunting at holds doubled (emulated arm, docs/operation.md). At these speeds the lead and ripple
 that r removes are a few hundredths of a degree."""
 _INV_CREEP_RAD_S = 1.0 / math.radians(CREEP_SPEED_DEG_S)
+STALL_PWM_FRACTION = 0.95
+STALL_S = 0.15
+STALL_DEG = 0.1
+"""Stall watchdog: a joint whose PID output stays at or above ``STALL_PWM_FRACTION`` of its TLIM for ``STALL_S``
+seconds while its reading moves less than ``STALL_DEG`` (board deg) is stalled — a stuck encoder (the board's PID
+then drives the real joint at full PWM through its range: it never sees it arrive) or a blocked joint. Over
+every scenario of tests/faults the longest healthy interval "saturated without moving 0.1°" was 39 ms."""
 _FEEDBACK_BROADCASTS = ("POSITION", "PID_VAL", "STATUS", "VELOCITY")
 _G1_BOARD_TYPE_2DC = 2
 
@@ -185,7 +192,8 @@ class Feedback:
     ``can_status`` and ``board_status`` (STATUS bytes).
     ``frames`` / ``rejected`` count decoded and rejected frames; ``overflows`` the boards' OVERFLOW broadcasts;
     ``foreign_commands`` commands to the boards sent by another node (a second master on the bus);
-    ``implausible`` POSITION readings rejected because they jumped more than :data:`POSITION_JUMP_DEG`.
+    ``implausible`` POSITION readings rejected because they jumped more than :data:`POSITION_JUMP_DEG`;
+    ``stalled`` per joint, latched: the stall watchdog fired (:data:`STALL_S`).
     """
 
     def __init__(self, n_joints: int, boards: tuple[int, ...]) -> None:
@@ -208,6 +216,7 @@ class Feedback:
         self.overflows = 0
         self.foreign_commands = 0
         self.implausible = 0
+        self.stalled = np.zeros(n_joints, dtype=bool)
 
     @property
     def any_fault(self) -> bool:
@@ -255,6 +264,10 @@ class BoardDriver:
         self._measured = [0] * n   # newest POSITION ticks per joint (mirror of feedback.ticks)
         self._seen = [False] * n   # a POSITION reading was accepted for the joint
         self._jump_ticks = [POSITION_JUMP_DEG * j.encoder for j in robot.joints]
+        self._stall_pwm = [STALL_PWM_FRACTION * j.pid.tlim for j in robot.joints]
+        self._stall_ticks = [STALL_DEG * j.encoder for j in robot.joints]
+        self._sat_since: list[float | None] = [None] * n  # when the joint's PID output saturated (caller's clock)
+        self._sat_ticks = [0] * n  # its reading then
         self._enc = np.array([j.encoder for j in robot.joints])
         self._joint_at: dict[tuple[int, int], int] = {(j.board, j.channel): i for i, j in enumerate(robot.joints)}
         lim = [sorted((j.ticks(j.q_min), j.ticks(j.q_max))) for j in robot.joints]
@@ -436,7 +449,22 @@ class BoardDriver:
         fb = self.feedback
         np.subtract(now, fb.last_rx, out=fb.age_s)
         np.subtract(now, fb.last_position, out=fb.position_age_s)
+        if self.enabled:
+            self._watch_stall(now)
         return fb
+
+    def _watch_stall(self, now: float) -> None:
+        """The stall watchdog (:data:`STALL_S`); sets ``feedback.stalled`` (latched)."""
+        pid = self.feedback.pid.tolist()
+        measured, since = self._measured, self._sat_since
+        for i in range(len(pid)):
+            if abs(pid[i]) < self._stall_pwm[i]:
+                since[i] = None
+            elif since[i] is None or abs(measured[i] - self._sat_ticks[i]) > self._stall_ticks[i]:
+                since[i] = now
+                self._sat_ticks[i] = measured[i]
+            elif now - since[i] >= STALL_S:
+                self.feedback.stalled[i] = True
 
     def command(self, qdot: np.ndarray, q: np.ndarray, now: float) -> int:
         """Send each joint's command: ``q`` (model rad) and ``qdot`` (rad/s), already limited by the safety layer.
@@ -504,19 +532,25 @@ class BoardDriver:
                 self._send(self.codec.encode("STOP_TRAJECTORY", board, ch))
 
     def stop(self) -> None:
-        """Zero velocity, let it settle (``can.stop_settle_s``), then idle and PWM off on every joint."""
+        """Zero velocity, let it settle (``can.stop_settle_s``), then idle and PWM off on every joint (a stalled
+        joint first, before the zero-velocity command)."""
         if not self.enabled:
             return
+        for i in np.flatnonzero(self.feedback.stalled):  # a stalled joint's PID would keep pushing: PWM off now
+            self._idle(*self._targets[i])
         self.halt()
         self._wait(lambda m: False, self.cfg.stop_settle_s)
-        idle = self.codec.gen.control_modes["IDLE"]
         for board, ch in self._targets:
-            if self.generation == "g1":
-                self._send(self.codec.encode("CONTROLLER_IDLE", board, ch))
-                self._send(self.codec.encode("DISABLE_PWM_PAD", board, ch))
-            else:  # G2: DISABLE_PWM_PAD is obsolete; SET_CONTROL_MODE idle turns the PWM off
-                self._send(self.codec.encode("SET_CONTROL_MODE", board, ch, idle))
+            self._idle(board, ch)
         self.enabled = False
+
+    def _idle(self, board: int, ch: int) -> None:
+        """Idle one joint with its PWM off (G1 CONTROLLER_IDLE + DISABLE_PWM_PAD, G2 SET_CONTROL_MODE idle)."""
+        if self.generation == "g1":
+            self._send(self.codec.encode("CONTROLLER_IDLE", board, ch))
+            self._send(self.codec.encode("DISABLE_PWM_PAD", board, ch))
+        else:  # G2: DISABLE_PWM_PAD is obsolete; SET_CONTROL_MODE idle turns the PWM off
+            self._send(self.codec.encode("SET_CONTROL_MODE", board, ch, self.codec.gen.control_modes["IDLE"]))
 
     def close(self) -> None:
         """Stop if enabled, then broadcast mask 0 (``robot.position_source_boards`` keep POSITION). Idempotent."""
