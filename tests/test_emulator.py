@@ -20,7 +20,7 @@ from jamesd.can.boards import BoardDriver
 from jamesd.can.bus import CanBus
 from jamesd.config import Config
 from jamesd.emulator import cli
-from jamesd.emulator.arm import ArmPhysics, MotorModel
+from jamesd.emulator.arm import SHOULDER_MOTOR, SMALL_MOTOR, ArmPhysics, MotorModel, james_motors
 from jamesd.emulator.emulator import Emulator
 from jamesd.emulator.faults import FaultConfig, FaultSpecError
 
@@ -503,11 +503,64 @@ def test_a_failing_bus_is_counted_not_fatal() -> None:
 
 def test_armature_is_the_reflected_rotor_net_of_the_drive_frame() -> None:
     arm = ArmPhysics(ROBOT)
-    m = MotorModel()
     assert arm.drive_frame_inertia == {"q0": pytest.approx(0.01)}  # the URDF's shoulder_q0_frame about y
     armature = [float(arm.model.dof_armature[v]) for v in arm._vadr]
-    assert armature[0] == pytest.approx(max(0.0, m.armature(ROBOT.joints[0]) - 0.01))
-    assert armature[1:] == pytest.approx([m.armature(j) for j in ROBOT.joints[1:]])
+    assert armature[0] == pytest.approx(max(0.0, arm.motors[0].armature(ROBOT.joints[0]) - 0.01))
+    assert armature[1:] == pytest.approx([m.armature(j) for m, j in zip(arm.motors[1:], ROBOT.joints[1:], strict=True)])
+
+
+def _worst_gravity_over_table_i(arm: ArmPhysics, points: int = 9) -> np.ndarray:
+    """Largest |gravity torque| on each board joint over a grid of Table I (N·m); q0's includes its mimic halves."""
+    import mujoco
+
+    m, d = arm.model, arm.data
+    mimics = []
+    for name, primary, mult, _ in arm._mimics:
+        jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+        mimics.append((arm.joints.index(next(j for j in arm.joints if j.name == primary)), mult,
+                       int(m.jnt_qposadr[jid]), int(m.jnt_dofadr[jid])))
+    worst = np.zeros(len(arm.joints))
+    for q in itertools.product(*[np.radians(np.linspace(j.q_min, j.q_max, points)) for j in arm.joints]):
+        d.qpos[arm._qadr] = q
+        for i, mult, qadr, _ in mimics:
+            d.qpos[qadr] = mult * q[i]
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        g = d.qfrc_bias[arm._vadr].copy()
+        for i, mult, _, vadr in mimics:
+            g[i] += mult * d.qfrc_bias[vadr]  # the halves' load reaches q0 through the coupling
+        worst = np.maximum(worst, np.abs(g))
+    return worst
+
+
+def test_every_drive_holds_and_lifts_the_arm_at_25_deg_s_with_margin() -> None:
+    """At 25 °/s and full duty each drive beats the worst gravity load over Table I plus friction and damping.
+
+    Shoulder drives (q0, q1) by >= 1.5x, the others by >= 1.25x (docs/emulator.md, "Drive sizing"). Before the
+    shoulder motor, q0 had 3.09 N·m of stall torque against 2.2 + 1.27 N·m of gravity plus friction.
+    """
+    arm = ArmPhysics(ROBOT)
+    assert arm.motors == james_motors(4) == (SHOULDER_MOTOR, SHOULDER_MOTOR, SMALL_MOTOR, SMALL_MOTOR)
+    worst = _worst_gravity_over_table_i(arm)
+    assert worst[0] == pytest.approx(2.2, abs=0.15) and worst[1] == pytest.approx(2.35, abs=0.15)
+    w = math.radians(25.0)
+    for i, (j, mot) in enumerate(zip(ROBOT.joints, arm.motors, strict=True)):
+        v = arm._vadr[i]
+        # gravity + all dry friction on the joint (transmission + URDF) + URDF viscous damping at 25 °/s
+        need = worst[i] + float(arm.model.dof_frictionloss[v]) + float(arm.model.dof_damping[v]) * w
+        margin = mot.available_torque(j, w) / need
+        assert margin >= (1.5 if i < 2 else 1.25), f"{j.name}: {margin:.2f}x"
+        assert math.degrees(mot.no_load_speed(j)) > 2.5 * 25.0
+        assert mot.supply_v / mot.resistance_ohm < 4.0  # stall current under the firmware's 4 A trip
+    # the small motor alone (the previous model of q0) cannot lift the stretched arm: stall < gravity + friction
+    small = SMALL_MOTOR
+    assert small.duty_gain(ROBOT.joints[0]) < worst[0] + small.joint_friction(ROBOT.joints[0])
+
+
+def test_one_motor_model_for_all_joints_or_one_per_joint() -> None:
+    assert ArmPhysics(ROBOT, motor=SMALL_MOTOR).motors == (SMALL_MOTOR,) * 4
+    with pytest.raises(ValueError, match="one motor model per joint"):
+        ArmPhysics(ROBOT, motor=(SMALL_MOTOR,) * 3)
 
 
 # ------------------------------------------------------------------------------------------------------------

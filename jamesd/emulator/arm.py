@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,6 +92,28 @@ class MotorModel:
         n = self.gear_ratio(joint)
         return self.rotor_inertia * n * n
 
+    def no_load_speed(self, joint: JointConfig) -> float:
+        """Joint speed at full duty without load (rad/s): V_s/(k_t·N)."""
+        return self.supply_v / (self.torque_constant * self.gear_ratio(joint))
+
+    def available_torque(self, joint: JointConfig, speed_rad_s: float) -> float:
+        """Joint torque at full duty while the joint turns at ``speed_rad_s`` (N·m): stall torque less back-EMF."""
+        return self.duty_gain(joint) - self.back_emf_damping(joint) * abs(speed_rad_s)
+
+
+# The wrist/elbow-class motor above, and a larger one for the shoulder (q0, q1), which lifts the whole arm. The
+# shoulder motor is a Ø22-26 mm-class ironless 12 V motor (motor constant k_t/√R = 9.4 mN·m/√W, about twice the
+# small one's 4.4): k_t = 23.1 mN·m/A, R = 6.1 Ω (stall 45 mN·m, 2.0 A — under the firmware's 4 A trip),
+# J_m = 2.5 g·cm². Chosen so that at 25 °/s each shoulder joint has ≥ 1.5× the worst gravity load over Table I plus
+# friction and damping (docs/emulator.md, "Drive sizing").
+SMALL_MOTOR = MotorModel()
+SHOULDER_MOTOR = MotorModel(resistance_ohm=6.1, torque_constant=0.0231, rotor_inertia=2.5e-7)
+
+
+def james_motors(n_joints: int) -> tuple[MotorModel, ...]:
+    """James's drives in joint order: the shoulder motor on q0 and q1, the small motor on the others."""
+    return tuple(SHOULDER_MOTOR if i < 2 else SMALL_MOTOR for i in range(n_joints))
+
 
 @dataclass(frozen=True)
 class ArmOptions:
@@ -152,7 +175,8 @@ class ArmPhysics:
 
     Args:
         robot: the robot configuration (joints, mapping, start posture).
-        motor: the motor model (one for all joints; the gear ratio differs per joint).
+        motor: one motor model for all joints, or one per joint (default :func:`james_motors`); the gear ratio
+            of each joint follows from its encoder factor.
         options: physics options (elastic tendons, margins, step).
         urdf_path: the URDF to load (default: the packaged one).
         start_q_deg: start posture, model degrees (default ``robot.start_q_deg``).
@@ -161,13 +185,21 @@ class ArmPhysics:
         ValueError: the URDF lacks a configured joint or the start posture has the wrong length.
     """
 
-    def __init__(self, robot: RobotConfig, motor: MotorModel | None = None, options: ArmOptions | None = None,
-                 urdf_path: str | Path | None = None, start_q_deg: tuple[float, ...] | None = None) -> None:
+    def __init__(self, robot: RobotConfig, motor: MotorModel | Sequence[MotorModel] | None = None,
+                 options: ArmOptions | None = None, urdf_path: str | Path | None = None,
+                 start_q_deg: tuple[float, ...] | None = None) -> None:
         self.robot = robot
-        self.motor = motor or MotorModel()
         self.options = options or ArmOptions()
         self.joints = robot.joints
         nj = len(self.joints)
+        if motor is None:
+            self.motors = james_motors(nj)
+        elif isinstance(motor, MotorModel):
+            self.motors = (motor,) * nj
+        else:
+            self.motors = tuple(motor)
+            if len(self.motors) != nj:
+                raise ValueError(f"need one motor model per joint ({nj}), got {len(self.motors)}")
         start = tuple(start_q_deg) if start_q_deg is not None else tuple(robot.start_q_deg)
         if len(start) != nj:
             raise ValueError(f"start posture needs {nj} angles, got {len(start)}")
@@ -193,10 +225,10 @@ class ArmPhysics:
         self._tick_a = [j.sign * math.degrees(1.0) * j.encoder for j in self.joints]
         self._tick_b = [(j.offset + j.zero) * j.encoder for j in self.joints]
         self._enc_terms = list(zip(self._tick_a, self._tick_b, self._enc_qadr, strict=True))
-        self._gain = [self.motor.duty_gain(j) for j in self.joints]
-        self._bemf = [self.motor.back_emf_damping(j) for j in self.joints]
+        self._gain = [mot.duty_gain(j) for mot, j in zip(self.motors, self.joints, strict=True)]
+        self._bemf = [mot.back_emf_damping(j) for mot, j in zip(self.motors, self.joints, strict=True)]
         # motor-shaft speed per joint speed, signed like the encoder (board = sign * model)
-        self._ratio = [j.sign * self.motor.gear_ratio(j) for j in self.joints]
+        self._ratio = [j.sign * mot.gear_ratio(j) for mot, j in zip(self.motors, self.joints, strict=True)]
         self._bridge = [True] * nj
         self._pwm = [0] * nj  # the PWM last applied (counts); ctrl is only written when it changes
         self._ctrl = self.data.ctrl
@@ -232,7 +264,7 @@ class ArmPhysics:
             eq.solref = [tc, 1.0]
             eq.solimp = list(_STIFF_EQ_SOLIMP)
         margin = math.radians(opt.hard_stop_margin_deg)
-        for cfg in self.joints:
+        for cfg, mot in zip(self.joints, self.motors, strict=True):
             js = by_name[cfg.name]
             lo, hi = sorted((math.radians(cfg.model_deg(cfg.fw_min)), math.radians(cfg.model_deg(cfg.fw_max))))
             js.range = [lo - margin, hi + margin]
@@ -244,21 +276,24 @@ class ArmPhysics:
             else:
                 js.armature = self._armature(spec, js, cfg)
             # dry friction of the transmission on the motor shaft, as a stiff friction constraint
-            shaft.frictionloss = float(shaft.frictionloss) + self.motor.joint_friction(cfg)
+            shaft.frictionloss = float(shaft.frictionloss) + mot.joint_friction(cfg)
             act = spec.add_actuator()
             act.name = f"motor_{cfg.name}"
             act.trntype = mujoco.mjtTrn.mjTRN_JOINT
             act.target = shaft.name
             act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
             act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-            act.gainprm[0] = cfg.sign * self.motor.duty_gain(cfg)  # +PWM turns towards +ticks
-            act.biasprm[2] = -self.motor.back_emf_damping(cfg)
+            act.gainprm[0] = cfg.sign * mot.duty_gain(cfg)  # +PWM turns towards +ticks
+            act.biasprm[2] = -mot.back_emf_damping(cfg)
             act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
             act.ctrlrange = [-1.0, 1.0]
         for js in spec.joints:
             if js.frictionloss > 0:
                 js.solref_friction = [2.0 * opt.timestep_s, 1.0]
                 js.solimp_friction = list(_STIFF_SOLIMP)
+
+    def _motor_of(self, cfg: JointConfig) -> MotorModel:
+        return self.motors[self.joints.index(cfg)]
 
     def _armature(self, spec: mujoco.MjSpec, js: mujoco.MjsJoint, cfg: JointConfig) -> float:
         """J_m·N², less the inertia the URDF already gives the joint's drive frame (never below 0).
@@ -270,7 +305,7 @@ class ArmPhysics:
         body = js.parent
         mimics = {m for m, primary, _, _ in self._mimics if primary == cfg.name}
         if not any(j.name in mimics for b in body.bodies for j in b.joints):
-            return self.motor.armature(cfg)
+            return self._motor_of(cfg).armature(cfg)
         inertia = np.diag(np.asarray(body.inertia, dtype=float))
         if body.fullinertia is not None and not np.isnan(body.fullinertia[0]):
             f = np.asarray(body.fullinertia, dtype=float)  # ixx iyy izz ixy ixz iyz
@@ -282,7 +317,7 @@ class ArmPhysics:
         axis = axis / np.linalg.norm(axis)
         about_axis = float(axis @ rot @ inertia @ rot.T @ axis)
         self.drive_frame_inertia[cfg.name] = about_axis
-        return max(0.0, self.motor.armature(cfg) - about_axis)
+        return max(0.0, self._motor_of(cfg).armature(cfg) - about_axis)
 
     def _add_rotor(self, spec: mujoco.MjSpec, link_joint: mujoco.MjsJoint, cfg: JointConfig) -> mujoco.MjsJoint:
         """A motor-side rotor on the link joint's axis, tied to the link by a fixed tendon (spring-damper)."""
@@ -300,7 +335,7 @@ class ArmPhysics:
         rj.type = mujoco.mjtJoint.mjJNT_HINGE
         rj.pos = link_joint.pos
         rj.axis = link_joint.axis
-        rj.armature = self.motor.armature(cfg)  # the rotor body is tiny: all of J_m·N² is armature here
+        rj.armature = self._motor_of(cfg).armature(cfg)  # the rotor body is tiny: all of J_m·N² is armature here
         rj.range = link_joint.range
         rj.limited = mujoco.mjtLimited.mjLIMITED_TRUE
         rj.solref_limit = link_joint.solref_limit
@@ -368,8 +403,8 @@ class ArmPhysics:
     def motor_currents_ma(self) -> list[int]:
         """Winding currents (mA) from the last applied duty and the motor-shaft speeds (0 with the bridge off)."""
         out = []
-        mot = self.motor
         for i, vadr in enumerate(self._enc_vadr):
+            mot = self.motors[i]
             if not self._bridge[i]:
                 out.append(0)
                 continue
