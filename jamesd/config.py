@@ -228,7 +228,7 @@ class LoopConfig:
     realtime: bool = True
     rt_priority: int = 80
     status_interval_s: float = 1.0
-    reference_band_deg: float = 1.0
+    reference_band_deg: float = 0.25
     fault_linger_s: float = 0.5
 
 
@@ -253,7 +253,7 @@ class CanConfig:
     channel: str = "can0"
     bitrate: int = 1_000_000
     command_mode: str = "auto"
-    lookahead_s: float = 0.05
+    lookahead_s: float = 0.02
     vel_timeout_ms: int = 50
     reply_timeout_s: float = 0.02
     accel_deg_s2: float = 200.0

@@ -9,9 +9,9 @@ private network namespace (``unshare -rn``, ``lo`` up with multicast and a 224.0
 multicast frame leaves this machine. The scenario (``python -m tests.faults.test_signals``, run inside the
 namespace) sends a target far enough away that the joints run at the saturation, SIGKILLs jamesd, and measures
 from the emulator's side (its status lines: the arm's link angles, every 20 ms) how far each joint travels after
-the kill. Goal: ≤ 1°. The defaults (look-ahead 50 ms, reference band 1°) allow up to 2.25° by construction and
-the measured q0 travel is 2.1–2.3°: that bound is what their test asserts. ``can.lookahead_s = 0.025`` with
-``loop.reference_band_deg = 0.25`` meets 1°, at the price of slower joints (both runs are tested).
+the kill. Goal: ≤ 1°, met by the defaults (look-ahead 20 ms, reference band 0.25°: 0.75° by construction plus the
+PID's overshoot; measured q0 0.61–0.92° at 22.0–22.7 °/s). The previous defaults (look-ahead 50 ms, band 1°) allow
+2.25° by construction (measured q0 2.1°): that bound is what the second run asserts (both runs are tested).
 """
 
 from __future__ import annotations
@@ -85,21 +85,23 @@ def _namespace_available() -> bool:
     return r.returncode == 0
 
 
-TUNED = "[can]\nlookahead_s = 0.025\n\n[loop]\nreference_band_deg = 0.25\n"
-"""Worst case under 1°: reference band 0.25° + 25 °/s × 25 ms look-ahead = 0.875°, plus the PID's overshoot."""
+PREVIOUS = "[can]\nlookahead_s = 0.05\n\n[loop]\nreference_band_deg = 1.0\n"
+"""The defaults before 2026-12-13: reference band 1° + 25 °/s × 50 ms look-ahead = 2.25°, plus the PID's overshoot."""
+MIN_Q0_SPEED_DEG_S = 15.0
+"""q0's speed before the kill with the defaults must not drop (measured 20.9–22.6 °/s for the 25 °/s command)."""
 
 
 @pytest.fixture(scope="module")
 def sigkill(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, Any]]:
-    """Both runs at once, each in its own namespace: the default configuration and :data:`TUNED`."""
+    """Both runs at once, each in its own namespace: the default configuration and :data:`PREVIOUS`."""
     if not _namespace_available():
         pytest.skip("no private network namespace (unshare -rn) on this machine: udp_multicast stays off")
-    tuned = tmp_path_factory.mktemp("sigkill") / "tuned.toml"
-    tuned.write_text(TUNED)
+    previous = tmp_path_factory.mktemp("sigkill") / "previous.toml"
+    previous.write_text(PREVIOUS)
     procs = {name: subprocess.Popen(["unshare", "-rn", sys.executable, "-m", "tests.faults.test_signals", *extra],
                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                     env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)})
-             for name, extra in (("default", []), ("tuned", ["--config", str(tuned)]))}
+             for name, extra in (("default", []), ("previous", ["--config", str(previous)]))}
     out = {}
     for name, p in procs.items():
         so, se = p.communicate(timeout=120)
@@ -120,24 +122,26 @@ def _check_kill(m: dict[str, Any], bound_deg: float, min_speed_deg_s: float) -> 
     assert m["settled_deg_s"] < 0.5  # and it stays put (the firmware holds its last target)
 
 
-def test_sigkill_default_configuration_travel_within_band_plus_lookahead(sigkill: dict[str, dict[str, Any]]) -> None:
-    """Defaults: the last POSITION_MOVE lies up to loop.reference_band_deg (1°) + 25 °/s × can.lookahead_s
-    (1.25°) beyond the measured angle: 2.25° worst case, plus the PID's own overshoot (0.15° allowed).
-    Measured: q0 (moving at ≈13 °/s, commanded 25 °/s: it lags at full PWM) travels 2.1–2.3°: the 1° goal is
-    NOT met with the defaults."""
+def test_sigkill_default_configuration_travels_at_most_1_degree(sigkill: dict[str, dict[str, Any]]) -> None:
+    """Issue 8's goal with the defaults: every joint travels ≤ 1° after SIGKILL while q0 runs at the saturation.
+
+    By construction the last POSITION_MOVE lies at most loop.reference_band_deg (0.25°) + 25 °/s ×
+    can.lookahead_s (0.5°) beyond the measured angle; the rest is the PID's overshoot. Measured (this 2-core VM,
+    7 runs): q0 0.61–0.92°, q0 at 22.0–22.7 °/s before the kill (a band of 0.1° travels 0.70° but slows streamed
+    motion, tests/test_emulator.py::test_streamed_position_moves_keep_the_boards_trajectory_moving)."""
     from jamesd.config import Config
 
     c = Config()
-    _check_kill(sigkill["default"], c.loop.reference_band_deg + QD_MAX * c.can.lookahead_s + 0.15, 10.0)
+    assert c.loop.reference_band_deg + QD_MAX * c.can.lookahead_s < TRAVEL_GOAL_DEG
+    _check_kill(sigkill["default"], TRAVEL_GOAL_DEG, MIN_Q0_SPEED_DEG_S)
+    assert sigkill["default"]["speed_before_deg_s"][0] > MIN_Q0_SPEED_DEG_S, "q0 slower than before"
 
 
-def test_sigkill_with_25ms_lookahead_and_quarter_degree_band_travels_under_1_degree(
-        sigkill: dict[str, dict[str, Any]]) -> None:
-    """With can.lookahead_s = 0.025 and loop.reference_band_deg = 0.25 (worst case 0.875° + the PID's overshoot)
-    1° holds — but the joints then move slower (q0 ≈5 °/s instead of ≈13 °/s for the same 25 °/s command): the
-    lead of the target over the measured angle is both what a kill leaves to travel and what drives a lagging
-    joint."""
-    _check_kill(sigkill["tuned"], TRAVEL_GOAL_DEG, 2.0)
+def test_sigkill_previous_defaults_travel_within_band_plus_lookahead(sigkill: dict[str, dict[str, Any]]) -> None:
+    """can.lookahead_s = 0.05, loop.reference_band_deg = 1 (the defaults before): the last target lies up to
+    1° + 1.25° beyond the measured angle, 2.25° worst case plus 0.15° PID overshoot; measured q0 2.1° at
+    ≈19 °/s — the 1° goal is not met, which is why the defaults changed."""
+    _check_kill(sigkill["previous"], 1.0 + QD_MAX * 0.05 + 0.15, 10.0)
 
 
 def _inside_namespace(daemon_args: list[str]) -> dict[str, Any]:
