@@ -217,7 +217,7 @@ def _expected_stop(gen: str) -> list[tuple[int, bytes]]:
 
 def test_g1_bring_up_command_stop_exact_frame_sequence(channel: str, peer_factory) -> None:
     peer = peer_factory(gen="g1")
-    driver, bus = _driver(channel)
+    driver, bus = _driver(channel, lookahead_s=0.05)  # the T_look this test's frames are written for
     info = driver.bring_up()
     assert {b: (i.generation, i.version) for b, i in info.items()} == {11: ("g1", 0x0112), 12: ("g1", 0x0113)}
     assert driver.mode == "position" and driver.enabled
