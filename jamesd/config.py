@@ -228,7 +228,7 @@ class LoopConfig:
     realtime: bool = True
     rt_priority: int = 80
     status_interval_s: float = 1.0
-    reference_band_deg: float = 0.25
+    reference_band_deg: float = 0.2
     fault_linger_s: float = 0.5
 
 

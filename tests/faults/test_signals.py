@@ -9,8 +9,8 @@ private network namespace (``unshare -rn``, ``lo`` up with multicast and a 224.0
 multicast frame leaves this machine. The scenario (``python -m tests.faults.test_signals``, run inside the
 namespace) sends a target far enough away that the joints run at the saturation, SIGKILLs jamesd, and measures
 from the emulator's side (its status lines: the arm's link angles, every 20 ms) how far each joint travels after
-the kill. Goal: ≤ 1°, met by the defaults (look-ahead 20 ms, reference band 0.25°: 0.75° by construction plus the
-PID's overshoot; measured q0 0.61–0.92° at 22.0–22.7 °/s). The previous defaults (look-ahead 50 ms, band 1°) allow
+the kill. Goal: ≤ 1°, met by the defaults (look-ahead 20 ms, reference band 0.2°: 0.7° by construction plus the
+PID's overshoot; measured q0 0.60–0.74° at 21.9–22.6 °/s). The previous defaults (look-ahead 50 ms, band 1°) allow
 2.25° by construction (measured q0 2.1°): that bound is what the second run asserts (both runs are tested).
 """
 
@@ -125,10 +125,11 @@ def _check_kill(m: dict[str, Any], bound_deg: float, min_speed_deg_s: float) -> 
 def test_sigkill_default_configuration_travels_at_most_1_degree(sigkill: dict[str, dict[str, Any]]) -> None:
     """Issue 8's goal with the defaults: every joint travels ≤ 1° after SIGKILL while q0 runs at the saturation.
 
-    By construction the last POSITION_MOVE lies at most loop.reference_band_deg (0.25°) + 25 °/s ×
+    By construction the last POSITION_MOVE lies at most loop.reference_band_deg (0.2°) + 25 °/s ×
     can.lookahead_s (0.5°) beyond the measured angle; the rest is the PID's overshoot. Measured (this 2-core VM,
-    7 runs): q0 0.61–0.92°, q0 at 22.0–22.7 °/s before the kill (a band of 0.1° travels 0.70° but slows streamed
-    motion, tests/test_emulator.py::test_streamed_position_moves_keep_the_boards_trajectory_moving)."""
+    6 runs): q0 0.60–0.74°, q0 at 21.9–22.6 °/s before the kill. A band of 0.25° travelled 0.56–0.99° (13 runs);
+    below ≈0.18° the band holds streamed motion back
+    (tests/test_emulator.py::test_streamed_position_moves_keep_the_boards_trajectory_moving)."""
     from jamesd.config import Config
 
     c = Config()
