@@ -127,7 +127,7 @@ def test_sigkill_default_configuration_travels_at_most_1_degree(sigkill: dict[st
 
     By construction the last POSITION_MOVE lies at most loop.reference_band_deg (0.2°) + 25 °/s ×
     can.lookahead_s (0.5°) beyond the measured angle; the rest is the PID's overshoot. Measured (this 2-core VM,
-    6 runs): q0 0.60–0.74°, q0 at 21.9–22.6 °/s before the kill. A band of 0.25° travelled 0.56–0.99° (13 runs);
+    12 runs): q0 0.60–0.74°, q0 at 21.9–22.6 °/s before the kill. A band of 0.25° travelled 0.56–0.99° (13 runs);
     below ≈0.18° the band holds streamed motion back
     (tests/test_emulator.py::test_streamed_position_moves_keep_the_boards_trajectory_moving)."""
     from jamesd.config import Config
