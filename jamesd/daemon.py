@@ -164,8 +164,11 @@ class Daemon:
             self.planner = ReferencePlanner(self.net, self.period_s, cfg.planner.resync_distance_m)
         except (network.WeightsError, ValueError) as exc:
             raise StartupError(f"controller: {exc}") from None
-        # the safety layer bounds the command over the longer of the period and the position look-ahead
-        self.safety_dt = max(self.period_s, cfg.can.lookahead_s)
+        # the safety layer bounds the command over the longer of the period and the position look-ahead (the
+        # driver's effective look-ahead, which is at least 1.5 periods: see BoardDriver.set_command_period)
+        from jamesd.can.boards import MIN_LOOKAHEAD_PERIODS
+
+        self.safety_dt = max(self.period_s, cfg.can.lookahead_s, MIN_LOOKAHEAD_PERIODS * self.period_s)
 
         if self.opts.record_dir is not None:
             self._open_recorder(weights)

@@ -453,9 +453,21 @@ def test_set_command_period_sets_the_speed_factor(channel: str, peer_factory) ->
         assert driver.command(qdot, q, now=1.0) == 4
         aid, data = _wait_log(peer, n_before + 4)[n_before]
         assert aid == 0x00B and data[0] == 27
-        want = replan_speed_factor(period, driver.cfg.lookahead_s) * 10.0 * j0.encoder / 10.0
+        want = replan_speed_factor(period, driver.lookahead_s) * 10.0 * j0.encoder / 10.0
         assert struct.unpack_from("<h", data, 5)[0] == round(want)
     with pytest.raises(ValueError):
         driver.set_command_period(0.0)
     driver.close()
+    bus.close()
+
+
+def test_lookahead_is_lengthened_to_a_steady_replan_at_long_periods(channel: str) -> None:
+    driver, bus = _driver(channel, lookahead_s=0.02)
+    driver.set_command_period(0.010)
+    assert driver.lookahead_s == 0.02  # 2 periods: the configured value stands
+    driver.set_command_period(0.020)
+    assert driver.lookahead_s == pytest.approx(0.030)  # 1 period would not re-plan steadily: 1.5 periods
+    assert 0.0 < replan_speed_factor(0.020, driver.lookahead_s) < 1.0
+    with pytest.raises(ValueError):
+        driver.set_command_period(0.0)
     bus.close()

@@ -104,6 +104,11 @@ def _replan_ratio(tau: float) -> float:
 _TAU_MIN_DISTANCE = 0.6  # tau at which look = ratio(tau)·duration is smallest (≈ 1.46 periods); smooth branch below
 
 
+#: The shortest position-streaming look-ahead, in command periods, for which the boards' re-planned minimum-jerk
+#: trajectories move steadily (replan_speed_factor has no steady solution below ≈ 1.46 periods).
+MIN_LOOKAHEAD_PERIODS = 1.5
+
+
 def replan_speed_factor(period_s: float, lookahead_s: float) -> float:
     """The POSITION_MOVE speed per commanded joint speed that makes streamed minimum-jerk re-plans move steadily.
 
@@ -283,6 +288,7 @@ class BoardDriver:
         self.last_command_time = -math.inf
         self._speed_cap = [math.inf] * n  # POSITION_MOVE speed ceiling per joint (ticks/s), set_speed_limit()
         # POSITION_MOVE speed per joint speed for the loop period (set_command_period)
+        self.lookahead_s = can_cfg.lookahead_s  # effective T_look (s); see set_command_period
         self._replan_gain = replan_speed_factor(LoopConfig().period_ms * 1e-3, can_cfg.lookahead_s)
         self._probe = Codec("g2", robot.pc_address, boards=self.boards, tables=self.tables)
         self.codec = self._probe
@@ -478,7 +484,7 @@ class BoardDriver:
         if not self.enabled:
             return 0
         sent = 0
-        look = self.cfg.lookahead_s
+        look = self.lookahead_s
         a, b, measured = self._a, self._b, self._measured
         lo, hi = self._min_ticks, self._max_ticks
         shift = self.robot.vel_shift
@@ -517,9 +523,16 @@ class BoardDriver:
     def set_command_period(self, period_s: float) -> None:
         """The interval between :meth:`command` calls (s, the loop period; default ``LoopConfig.period_ms``).
 
-        Sets the POSITION_MOVE speed factor ``r`` (:func:`replan_speed_factor`). Raises ValueError if not > 0.
+        Sets the POSITION_MOVE speed factor ``r`` (:func:`replan_speed_factor`) and the effective look-ahead
+        :attr:`lookahead_s` = max(``can.lookahead_s``, :data:`MIN_LOOKAHEAD_PERIODS` periods): below ≈ 1.46 periods
+        the boards' re-planned minimum-jerk moves have no steady solution (stop-and-go), so a short configured
+        look-ahead (the 20 ms default, chosen for the SIGKILL travel at 10 ms) is lengthened at long periods.
+        Raises ValueError if not > 0.
         """
-        self._replan_gain = replan_speed_factor(period_s, self.cfg.lookahead_s)
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"the command period must be > 0 s, not {period_s}")
+        self.lookahead_s = max(self.cfg.lookahead_s, MIN_LOOKAHEAD_PERIODS * period_s)
+        self._replan_gain = replan_speed_factor(period_s, self.lookahead_s)
 
     def halt(self) -> None:
         """Zero velocity on every joint, staying enabled (G1 VELOCITY_MOVE 0, G2 STOP_TRAJECTORY)."""
