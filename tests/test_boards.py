@@ -118,6 +118,9 @@ def channel() -> str:
 
 def _driver(channel: str, **can_kw: object) -> tuple[BoardDriver, CanBus]:
     bus = CanBus(can.Bus(interface="virtual", channel=channel))
+    # a generous reply timeout: on a loaded machine the scripted peer's thread can answer after the 20 ms default,
+    # and the driver's retry would then add a frame to the exact sequences these tests compare
+    can_kw.setdefault("reply_timeout_s", 0.25)
     cfg = CanConfig(interface="virtual", channel=channel, stop_settle_s=0.01, **can_kw)  # type: ignore[arg-type]
     return BoardDriver(bus, RobotConfig(), cfg), bus
 
