@@ -258,34 +258,32 @@ class _Axis:
         self.curtf = 0.0
         self.xf = limit
 
-    def step_trajectory(self) -> int:
-        """Next desired position of the running trajectory (ticks)."""
+    def _advance(self) -> int | None:
+        """The trajectory's next point (ticks), or None at the step where it ends (the firmware's shared core)."""
         if self.ended:
-            a = self.xf
-        elif self.curtf == 0:
+            return self.xf
+        if self.curtf == 0:
             self.curtf = self.stepf
-            a = self.x0
-        elif self.curtf < 1.0 - self.stepf:
+            return self.x0
+        if self.curtf < 1.0 - self.stepf:
             a = int(self._p5f(self.curtf)) + self.x0
             self.curtf += self.stepf
-        else:
-            self.ended = True
+            return a
+        self.ended = True
+        return None
+
+    def step_trajectory(self) -> int:
+        """Next desired position of the running trajectory (ticks)."""
+        a = self._advance()
+        if a is None:
             return self.xf
         self.prev_a = a
         return a
 
     def step_trajectory_delta(self) -> int:
         """Increment of the running trajectory since the last step (VELOCITY mode adds it to desired)."""
-        if self.ended:
-            a = self.xf
-        elif self.curtf == 0:
-            self.curtf = self.stepf
-            a = self.x0
-        elif self.curtf < 1.0 - self.stepf:
-            a = int(self._p5f(self.curtf)) + self.x0
-            self.curtf += self.stepf
-        else:
-            self.ended = True
+        a = self._advance()
+        if a is None:
             return 0
         delta = a - self.prev_a
         self.prev_a = a
