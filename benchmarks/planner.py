@@ -8,8 +8,9 @@ Run from the repository root::
 
 Prints tables and writes every number to a JSON file (``--json``, default ``planner_benchmark.json``).
 
-* μ_0: median time of one forward pass of the first stage network (``jamesd.planner.network.Mu0``), in blocks of
-  1000 calls, for each weights file found (default ``weights/*.npz``).
+* μ_0: median time of one forward pass of the first stage network (``jamesd.planner.network.Mu0.evaluate``, ξ
+  already in its input buffer, as the planner calls it), in blocks of 1000 held-out states, for each weights file
+  found (default ``weights/*.npz``); also ``mu0(x)`` with the copy of ξ in and of u out.
 * exact MPC step: the time to re-solve the FH problem for one state warm-started with the shifted previous plan
   (``jamesd.planner.exact.ExactSolver``), median over closed-loop runs from held-out states; also the same step
   with scipy's general-purpose L-BFGS-B (``solve_lbfgsb``) for comparison. Ratio = MPC step / μ_0.
@@ -50,19 +51,36 @@ def _unit(d: tuple[float, ...]) -> np.ndarray:
 # timings
 
 def time_mu0(net: Any, blocks: int = 31, calls: int = 1000) -> dict:
-    """Median µs of one μ_0 call (block means over ``calls`` calls on held-out states)."""
+    """Median µs of one μ_0 forward pass, as the planner calls it, on held-out states (block means of ``calls``).
+
+    The planner writes ξ into the network's input buffer and calls ``evaluate()``; a block times
+    ``xi[:6] = x; evaluate()`` over ``calls`` states and the same loop with the write alone, and the forward pass
+    is their difference (``median_us``). ``call_median_us`` is the convenience ``mu0(x)`` (copy in and out).
+    """
     mu0 = net.mu0()
-    xs = sample_states(np.random.default_rng(1), calls, net.preset())
+    xs = list(sample_states(np.random.default_rng(1), calls, net.preset()))
+    buf, evaluate = mu0.xi[:NX], mu0.evaluate
     for x in xs[:100]:
         mu0(x)
-    per_call = []
+    forward, write_only, call = [], [], []
     for _ in range(blocks):
         t0 = time.perf_counter_ns()
         for x in xs:
+            buf[:] = x
+            evaluate()
+        t1 = time.perf_counter_ns()
+        for x in xs:
+            buf[:] = x
+        t2 = time.perf_counter_ns()
+        for x in xs:
             mu0(x)
-        per_call.append((time.perf_counter_ns() - t0) / calls / 1e3)
-    return {"median_us": float(np.median(per_call)), "min_us": float(np.min(per_call)), "blocks": blocks,
-            "calls_per_block": calls}
+        t3 = time.perf_counter_ns()
+        forward.append((t1 - t0) / calls / 1e3)
+        write_only.append((t2 - t1) / calls / 1e3)
+        call.append((t3 - t2) / calls / 1e3)
+    per_call = np.asarray(forward) - np.asarray(write_only)
+    return {"median_us": float(np.median(per_call)), "min_us": float(np.min(per_call)),
+            "call_median_us": float(np.median(call)), "blocks": blocks, "calls_per_block": calls}
 
 
 def time_mpc_step(p: Preset, n_states: int, steps: int) -> dict:

@@ -20,6 +20,7 @@ import json
 import math
 import zipfile
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -108,8 +109,9 @@ class Mu0:
     """μ_0(ξ) for one sample with preallocated buffers (the receding-horizon law, evaluated every planner step).
 
     The input normalisation, the biases and the hidden tanh's affine form ``tanh(a) = 2σ(2a) − 1`` (σ = logistic,
-    cheaper than numpy's float64 tanh) are folded into augmented matrices at construction, so one call is five
-    numpy operations with ``out=`` and no allocation: dot, σ, dot, tanh, scale.
+    cheaper than numpy's float64 tanh) are folded into augmented matrices at construction, so one forward pass is
+    three numpy calls with output buffers and no allocation (dot, σ, dot; bound methods, positional ``out``: the
+    keyword form costs about 0.5 µs more per call), then the three output ``U·tanh`` in scalar math.
     """
 
     def __init__(self, net: Network) -> None:
@@ -118,31 +120,38 @@ class Mu0:
         self._Ka = np.ascontiguousarray(2.0 * np.hstack([net.K[0] / net.in_scale, net.k[0][:, None]]))
         # C_aug [3, ν+1] = [2 C_0 | b_0 − C_0 1] acts on [σ(2 a1), 1]: C_0 tanh(a1) + b_0.
         self._Ca = np.ascontiguousarray(np.hstack([2.0 * net.C[0], (net.b[0] - net.C[0].sum(axis=1))[:, None]]))
-        self._U = np.full(NU, float(net.U))  # an array operand: cheaper than a Python scalar per call
+        self._U = float(net.U)
         self.xi = np.zeros(NX + 1)  # input buffer [ξ, 1]: write ξ into xi[:6] (or use __call__)
         self.xi[NX] = 1.0
         self._h = np.zeros(nu + 1)
         self._h[nu] = 1.0
         self._hv = self._h[:nu]
-        self.u = np.zeros(NU)  # output buffer (m/s²)
+        self._y = np.zeros(NU)  # output pre-activation C_0 tanh(a1) + b_0
+        self.u = np.zeros(NU)  # output buffer of __call__ (m/s²)
+        self.evaluate = self._forward_pass()
 
-    def evaluate(self) -> np.ndarray:
-        """μ_0 of the state already written into ``self.xi[:6]``; returns the ``self.u`` buffer (overwritten)."""
-        np.dot(self._Ka, self.xi, out=self._hv)
-        _expit(self._hv, out=self._hv)
-        np.dot(self._Ca, self._h, out=self.u)
-        np.tanh(self.u, out=self.u)
-        np.multiply(self.u, self._U, out=self.u)
-        return self.u
+    def _forward_pass(self) -> Callable[[], tuple[float, float, float]]:
+        """The forward pass as a closure over its buffers (no attribute lookups per call)."""
+        hidden = np.asfortranarray(self._Ka).dot  # column-major: OpenBLAS's gemv is ~0.1 µs faster on it
+        output = self._Ca.dot
+        xi, hv, h, y, U, tanh, tolist = self.xi, self._hv, self._h, self._y, self._U, math.tanh, self._y.tolist
+
+        def evaluate() -> tuple[float, float, float]:
+            """μ_0 of the state already written into ``xi[:6]``: (u_x, u_y, u_z) in m/s²."""
+            hidden(xi, hv)
+            _expit(hv, hv)
+            output(h, y)
+            y0, y1, y2 = tolist()
+            return U * tanh(y0), U * tanh(y1), U * tanh(y2)
+
+        return evaluate
 
     def __call__(self, xi: np.ndarray) -> np.ndarray:
         """μ_0(ξ) for ξ [6] (m, m/s); returns the internal ``u`` buffer [3] (m/s², overwritten on the next call)."""
         self.xi[:NX] = xi
-        return self.evaluate()
+        self.u[:] = self.evaluate()
+        return self.u
 
-
-# --------------------------------------------------------------------------------------------------------------
-# Files
 
 def _check_period(dt: float, period_s: float) -> None:
     if not (math.isfinite(period_s) and period_s > 0.0):
