@@ -82,7 +82,13 @@ def _dls_core(J: Sequence[Sequence[float]], v0: float, v1: float, v2: float, qa:
     g12 = b0 * c0 + b1 * c1 + b2 * c2 + b3 * c3
     lam = _gram_lambda_min(g00, g11, g22, g01, g02, g12)
     sigma_min = math.sqrt(lam) if lam > 0.0 else (0.0 if lam <= 0.0 else math.nan)
-    k2 = adaptive_damping(sigma_min, k_bar, sigma_bar) if sigma_min == sigma_min else math.nan
+    if sigma_min > sigma_bar:  # eq. (7), adaptive_damping() inlined (a call costs as much as the formula)
+        k2 = 0.0
+    elif sigma_min == sigma_min:
+        r = sigma_min / sigma_bar
+        k2 = (1.0 - r * r) * k_bar
+    else:
+        k2 = math.nan
     h00 = g00 + k2
     h11 = g11 + k2
     h22 = g22 + k2
@@ -115,10 +121,17 @@ def _dls_core(J: Sequence[Sequence[float]], v0: float, v1: float, v2: float, qa:
     if exact_null:
         # ker J is spanned by the generalized cross product n of J's rows: n_i = (−1)^i det(J without column i),
         # |n|² = det(J Jᵀ). (I − J⁺J) qdot_a = n (n·qdot_a)/|n|².
-        n0 = a1 * (b2 * c3 - b3 * c2) - a2 * (b1 * c3 - b3 * c1) + a3 * (b1 * c2 - b2 * c1)
-        n1 = -(a0 * (b2 * c3 - b3 * c2) - a2 * (b0 * c3 - b3 * c0) + a3 * (b0 * c2 - b2 * c0))
-        n2 = a0 * (b1 * c3 - b3 * c1) - a1 * (b0 * c3 - b3 * c0) + a3 * (b0 * c1 - b1 * c0)
-        n3 = -(a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0))
+        # (the six 2×2 minors of the last two rows, d_ij = b_i c_j − b_j c_i, each computed once)
+        d23 = b2 * c3 - b3 * c2
+        d13 = b1 * c3 - b3 * c1
+        d12 = b1 * c2 - b2 * c1
+        d03 = b0 * c3 - b3 * c0
+        d02 = b0 * c2 - b2 * c0
+        d01 = b0 * c1 - b1 * c0
+        n0 = a1 * d23 - a2 * d13 + a3 * d12
+        n1 = -(a0 * d23 - a2 * d03 + a3 * d02)
+        n2 = a0 * d13 - a1 * d03 + a3 * d01
+        n3 = -(a0 * d12 - a1 * d02 + a2 * d01)
         nn = n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3
         if nn > _NULL_DET_MIN:
             f = (n0 * p0 + n1 * p1 + n2 * p2 + n3 * p3) / nn
@@ -278,12 +291,14 @@ class CLIK:
         q0, q1, q2, q3 = q.tolist()
         qa = [-w0 * (q0 - m0), -w1 * (q1 - m1), -w2 * (q2 - m2), -w3 * (q3 - m3)]
         Jl = J.tolist()
-        *qd, k2, smin = _dls_core(Jl, v0, v1, v2, qa, self._k_bar, self._sigma_bar, self._exact_null)
+        qd0, qd1, qd2, qd3, k2, smin = _dls_core(Jl, v0, v1, v2, qa, self._k_bar, self._sigma_bar,
+                                                 self._exact_null)
         fixed = 0
         if bounds is not None:
             lo, hi = bounds
-        if bounds is not None and not (lo[0] <= qd[0] <= hi[0] and lo[1] <= qd[1] <= hi[1]
-                                       and lo[2] <= qd[2] <= hi[2] and lo[3] <= qd[3] <= hi[3]):
+        if bounds is not None and not (lo[0] <= qd0 <= hi[0] and lo[1] <= qd1 <= hi[1]
+                                       and lo[2] <= qd2 <= hi[2] and lo[3] <= qd3 <= hi[3]):
+            qd = [qd0, qd1, qd2, qd3]
             for _ in range(3):  # at most 3 joints held: then one is left to solve for
                 # hold the joint that overshoots its interval by the largest factor (one at a time: holding one
                 # changes what the others need)
@@ -320,11 +335,12 @@ class CLIK:
                 for i in range(4):
                     if not fixed >> i & 1:
                         qd[i] = sol[i]
+            qd0, qd1, qd2, qd3 = qd
         out = self._qdot
-        out[0] = qd[0]
-        out[1] = qd[1]
-        out[2] = qd[2]
-        out[3] = qd[3]
+        out[0] = qd0
+        out[1] = qd1
+        out[2] = qd2
+        out[3] = qd3
         self.last_k2 = k2
         self.last_sigma_min = smin
         self.last_fixed = fixed
@@ -332,7 +348,15 @@ class CLIK:
         self.last_error_norm = math.sqrt(err2)
         if not saturated and 0.0 < dt < math.inf and err2 < self._zone2:  # NaN fails the comparisons
             lim = self._ilim
-            self._z0 = min(lim, max(-lim, self._z0 + e0 * dt))
-            self._z1 = min(lim, max(-lim, self._z1 + e1 * dt))
-            self._z2 = min(lim, max(-lim, self._z2 + e2 * dt))
+            nlim = -lim
+            # min(lim, max(-lim, z)) as conditional expressions (the same picks, without two builtin calls)
+            z = self._z0 + e0 * dt
+            z = z if z > nlim else nlim
+            self._z0 = z if z < lim else lim
+            z = self._z1 + e1 * dt
+            z = z if z > nlim else nlim
+            self._z1 = z if z < lim else lim
+            z = self._z2 + e2 * dt
+            z = z if z > nlim else nlim
+            self._z2 = z if z < lim else lim
         return out

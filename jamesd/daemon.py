@@ -57,6 +57,7 @@ AXIS_FAULT_BITS = ((0x01, "undervoltage"), (0x02, "overload"), (0x04, "external"
                    (0x10, "hall"), (0x20, "absolute-encoder"), (0x40, "encoder-drift"))
 CAN_BUS_OFF = 0x02
 BOARD_OVER_TEMPERATURE = 0x02
+_DEG = 180.0 / math.pi  # rad → deg at the state message's edge
 
 
 class Mode(enum.StrEnum):
@@ -158,6 +159,7 @@ class Daemon:
             raise StartupError(f"kinematic model: {exc}") from None
         self.q_min = np.asarray(self.kin.q_min, dtype=float)
         self.q_max = np.asarray(self.kin.q_max, dtype=float)
+        self._q_min_l, self._q_max_l = self.q_min.tolist(), self.q_max.tolist()  # for the per-tick q_ref clip
         try:
             self.clik = CLIK(cfg.clik, self.q_min, self.q_max)
             self.safety = SafetyLayer(cfg.safety, self.q_min, self.q_max)
@@ -430,20 +432,23 @@ class Daemon:
             cmd = self.zio.command.poll()
         clock.mark(0)
         q = fb.q
+        ql = q.tolist()  # the feedback as floats, once: checks, q_ref update and state fill read these
+        qdl = fb.qdot.tolist()
         if self.mode == Mode.FAULT:
-            self._fill_state(msg, fb, None, None, None)
+            self._fill_state(msg, ql, qdl, None, None, None)
             for p in (1, 2, 3):
                 clock.mark(p)
             return
-        fault = self._check_feedback(fb, now)
-        x = None
+        fault = self._check_feedback(fb, now, ql, qdl)
+        xl = None
         if fault is None:
             x, J = self.kin.fk_jac(q)
-            if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])):
+            xl = x.tolist()
+            if not (math.isfinite(xl[0]) and math.isfinite(xl[1]) and math.isfinite(xl[2])):
                 fault = "non-finite hand position"
         if fault is not None:
             self._enter_fault(fault)
-            self._fill_state(msg, fb, x, None, None)
+            self._fill_state(msg, ql, qdl, xl, None, None)
             for p in (1, 2, 3):
                 clock.mark(p)
             return
@@ -459,38 +464,75 @@ class Daemon:
             x_ref, xd_ref = self._x_hold, None
         clock.mark(1)
         # -- CLIK + safety
+        qd_cmd = self._qd_cmd
         if follow:
             qdot = self.clik.step(x_ref, xd_ref, x, J, q, dt, self._saturated)
             res = self.safety.apply(q, qdot, self.safety_dt)
             if res.fault is not None:
                 self._enter_fault(f"safety: {res.fault}")
-                self._fill_state(msg, fb, x, x_ref, xd_ref)
+                self._fill_state(msg, ql, qdl, xl, x_ref, xd_ref)
                 clock.mark(2)
                 clock.mark(3)
                 return
             self._saturated = res.saturated
-            self._qd_cmd[:] = res.qdot
+            qd_cmd[:] = res.qdot
         else:
             self._saturated = False
-            self._qd_cmd[:] = 0.0
+            qd_cmd[:] = 0.0
         clock.mark(2)
         # -- write: the boards get the joint reference q_ref (not the measured q) as the base of their command
         qr = self._q_ref
         if follow:
-            self.driver.command(self._qd_cmd, qr, now)
+            self.driver.command(qd_cmd, qr, now)
             # q_ref advances by exactly the safe command, stays within a band of the measured q and the limits
-            np.multiply(self._qd_cmd, dt, out=self._dq)
-            qr += self._dq
-            np.clip(qr, q - self._ref_band, q + self._ref_band, out=qr)
-            np.clip(qr, self.q_min, self.q_max, out=qr)
+            # (np.clip's max-then-min per joint, on floats: four joints cost less than one numpy call)
+            band = self._ref_band
+            q_lo, q_hi = self._q_min_l, self._q_max_l
+            rl = qr.tolist()
+            for i, c in enumerate(qd_cmd.tolist()):
+                r = rl[i] + c * dt
+                lo = ql[i] - band
+                if r < lo:
+                    r = lo
+                hi = ql[i] + band
+                if r > hi:
+                    r = hi
+                if r < q_lo[i]:
+                    r = q_lo[i]
+                if r > q_hi[i]:
+                    r = q_hi[i]
+                rl[i] = r
+            qr[:] = rl
         else:
             qr[:] = self._q_hold
-            self.driver.command(self._qd_cmd, qr, now)
+            self.driver.command(qd_cmd, qr, now)
         clock.mark(3)
-        self._fill_state(msg, fb, x, x_ref, xd_ref)
+        self._fill_state(msg, ql, qdl, xl, x_ref, xd_ref)
 
-    def _check_feedback(self, fb: Any, now: float) -> str | None:
-        """The watchdogs on the feedback: staleness, fault bits, non-finite values. None when healthy."""
+    def _check_feedback(self, fb: Any, now: float, q: list[float] | None = None,
+                        qdot: list[float] | None = None) -> str | None:
+        """The watchdogs on the feedback: staleness, fault bits, non-finite values. None when healthy.
+
+        ``q``/``qdot`` are ``fb.q.tolist()``/``fb.qdot.tolist()`` when the caller has them already.
+        """
+        # Fast healthy-tick screen on Python lists (one .tolist() per array, no numpy scalar reads): it passes
+        # only when every watchdog below would; anything suspicious goes to _feedback_fault, which names it.
+        limit = self.feedback_timeout_s
+        for age in fb.position_age_s.tolist():
+            if not age <= limit:  # NaN fails too
+                return self._feedback_fault(fb)
+        if q is None:
+            q = fb.q.tolist()
+        if qdot is None:
+            qdot = fb.qdot.tolist()
+        # a sum is non-finite when any term is (inf, NaN, inf − inf); a finite overflow only takes the slow path
+        if (any(fb.fault.tolist()) or any(fb.stalled.tolist()) or any(fb.can_status.tolist())
+                or any(fb.board_status.tolist()) or not math.isfinite(sum(q) + sum(qdot))):
+            return self._feedback_fault(fb)
+        return None
+
+    def _feedback_fault(self, fb: Any) -> str | None:
+        """The first failing watchdog on the feedback, in priority order, as a message (None when healthy)."""
         ages = fb.position_age_s
         limit = self.feedback_timeout_s
         for k, b in enumerate(fb.boards):
@@ -546,42 +588,34 @@ class Daemon:
             self._held = False
             log.info("resume: operator command")
 
-    def _fill_state(self, msg: dict[str, Any], fb: Any, x: Any, x_ref: Any, xd_ref: Any) -> None:
+    def _fill_state(self, msg: dict[str, Any], q: list[float], qd: list[float], x: list[float] | None,
+                    x_ref: np.ndarray | None, xd_ref: np.ndarray | None) -> None:
+        """Write this tick into the state message: ``q`` (rad) and ``qd`` (rad/s) the feedback as float lists,
+        ``x`` the hand (m, list) when known, ``x_ref``/``xd_ref`` the reference (m, m/s) when planned."""
         clock = self.clock
         zt = self.zio.target
         msg["t"] = clock.time_s()
         msg["tick"] = clock.tick
         msg["mode"] = self.mode.value
         msg["held"] = self._held
-        deg = 180.0 / math.pi
-        q = fb.q
-        qd = fb.qdot
-        c = self._qd_cmd
-        mq, mqd, mc = msg["q"], msg["qd"], msg["qd_cmd"]
-        for i in range(4):
-            mq[i] = q[i] * deg
-            mqd[i] = qd[i] * deg
-            mc[i] = float(c[i]) * deg
+        deg = _DEG
+        msg["q"][:] = [v * deg for v in q]
+        msg["qd"][:] = [v * deg for v in qd]
+        msg["qd_cmd"][:] = [v * deg for v in self._qd_cmd.tolist()]
         if x is not None:
-            msg["x"][:] = (float(x[0]), float(x[1]), float(x[2]))
+            msg["x"][:] = x
         if x_ref is not None:
-            msg["x_ref"][:] = (float(x_ref[0]), float(x_ref[1]), float(x_ref[2]))
-        if xd_ref is not None:
-            msg["xd_ref"][:] = (float(xd_ref[0]), float(xd_ref[1]), float(xd_ref[2]))
-        else:
-            msg["xd_ref"][:] = (0.0, 0.0, 0.0)
+            msg["x_ref"][:] = x_ref.tolist()
+        msg["xd_ref"][:] = (0.0, 0.0, 0.0) if xd_ref is None else xd_ref.tolist()
         if zt.valid:
-            p = zt.p
-            msg["target"] = [float(p[0]), float(p[1]), float(p[2])]
+            p = zt.p.tolist()
+            msg["target"] = p
             if x is not None:
                 msg["err"] = math.sqrt((p[0] - x[0]) ** 2 + (p[1] - x[1]) ** 2 + (p[2] - x[2]) ** 2)
             msg["target_seq"] = zt.seq
         msg["late_us"] = clock.late_ns * 1e-3
         st = clock.stats
-        prev = st.phase_us[(st.count - 1) % st.capacity]  # the previous tick's row (this one is not finished)
-        ph = msg["phase_us"]
-        for k in range(5):
-            ph[k] = float(prev[k])
+        msg["phase_us"][:] = st.phase_us[(st.count - 1) % st.capacity].tolist()  # the previous tick's row
         msg["overruns"] = st.overruns
         msg["skipped"] = st.skipped
         msg["rejected"] = zt.rejected

@@ -128,40 +128,49 @@ def _limit(ql: list[float], cl: list[float], dt: float, lol: list[float], hil: l
         return _fault(out, FAULT_Q)
     if len(cl) != 4:
         return _fault(out, FAULT_COMMAND)
-    if not all(map(math.isfinite, ql)):
+    # A sum is non-finite whenever a term is (inf, NaN, inf − inf): check term by term only then, so that a
+    # finite overflow is no fault.
+    if not math.isfinite(ql[0] + ql[1] + ql[2] + ql[3]) and not all(map(math.isfinite, ql)):
         return _fault(out, FAULT_Q)
-    if not all(map(math.isfinite, cl)):
+    if not math.isfinite(cl[0] + cl[1] + cl[2] + cl[3]) and not all(map(math.isfinite, cl)):
         return _fault(out, FAULT_COMMAND)
     if not 0.0 < dt < math.inf:
         return _fault(out, FAULT_DT)
     step = _STEP_SHRINK / dt
     limited = 0
     peak = 0.0
-    for i in range(4):
-        c = cl[i]
+    bit = 1
+    safe = []
+    for c, qi, a, b in zip(cl, ql, lol, hil, strict=True):
+        # toward a limit at distance d the limit allows min(ramp·d, step·d), none at or beyond it (d ≤ 0);
+        # c > that allowance exactly when c > ramp·d or c > step·d
         if c > 0.0:
-            d = hil[i] - ql[i]  # distance to the upper limit (rad), ≤ 0 at or beyond it
-            allowed = 0.0 if not d > 0.0 else min(ramp * d, step * d)
-            if c > allowed:
-                cl[i] = c = allowed
-                limited |= 1 << i
+            d = b - qi
+            if c > ramp * d or c > step * d:
+                c = min(ramp * d, step * d) if d > 0.0 else 0.0
+                limited |= bit
+            mag = c
         elif c < 0.0:
-            d = ql[i] - lol[i]
-            allowed = 0.0 if not d > 0.0 else min(ramp * d, step * d)
-            if -c > allowed:
-                cl[i] = c = -allowed
-                limited |= 1 << i
-            c = -c
-        if c > peak:
-            peak = c
+            d = qi - a
+            if -c > ramp * d or -c > step * d:
+                c = -min(ramp * d, step * d) if d > 0.0 else -0.0
+                limited |= bit
+            mag = -c
+        else:
+            mag = c
+        if mag > peak:
+            peak = mag
+        safe.append(c)
+        bit <<= 1
     if peak > qd_max:
         scale = qd_max / peak
-        cl = [c * scale for c in cl]
+        safe = [c * scale for c in safe]
         out.saturated = True
     else:
         scale = 1.0
         out.saturated = limited != 0
-    out.qdot[:] = cl
+    qdot = out.qdot
+    qdot[0], qdot[1], qdot[2], qdot[3] = safe  # four item writes cost less than one slice assignment
     out.scale = scale
     out.limited = limited
     out.fault = None

@@ -15,7 +15,8 @@ U·dt), so the hand heads for a far target at a trained speed, gets as near as i
 A non-finite target is ignored (the last valid one is kept, or the reference holds still if there was none) and
 counted.
 
-Hot path: :meth:`ReferencePlanner.step` allocates no arrays; it returns its internal buffers.
+Hot path: :meth:`ReferencePlanner.step` allocates no arrays and works on Python floats (on 3-vectors a numpy call
+costs more than the arithmetic); it returns its internal buffers, which mirror that state.
 """
 
 from __future__ import annotations
@@ -51,19 +52,21 @@ class ReferencePlanner:
         self.resync_m = float(resync_m)
         self._resync2 = self.resync_m ** 2
         self._mu0: Mu0 = net.mu0()
+        self._mu0_eval = self._mu0.evaluate  # μ_0 of the state in the network's input buffer, (u_x, u_y, u_z)
         self._xi = self._mu0.xi[:NX]  # the network's input buffer (ξ), written in place
-        self._xi_pos = self._xi[POS[0]:NX:2]  # views: position errors dx, dy, dz
-        self._xi_vel = self._xi[VEL[0]:NX:2]  # velocity errors dvx, dvy, dvz
-        self._lo = -np.asarray(net.in_scale, dtype=float)
-        self._hi = np.asarray(net.in_scale, dtype=float).copy()
+        if not (np.array_equal(POS, (0, 2, 4)) and np.array_equal(VEL, (1, 3, 5))):
+            raise ValueError(f"ξ order must be [dx, dvx, dy, dvy, dz, dvz] (POS {POS}, VEL {VEL})")
+        self._in_scale = [float(v) for v in net.in_scale]  # the trained box ±in_scale of ξ (m, m/s)
         self._vcap = float(np.min(net.in_scale[VEL]))  # trained velocity range (m/s)
-        self.x_ref = np.zeros(NU)  # x* (m)
+        # The state lives in Python floats (scalar math beats numpy on 3-vectors); x_ref, xd_ref, u mirror it.
+        self._x = (0.0, 0.0, 0.0)  # x* (m)
+        self._xd = (0.0, 0.0, 0.0)  # ẋ* (m/s)
+        self._u = (0.0, 0.0, 0.0)  # held acceleration (m/s²)
+        self.x_ref = np.zeros(NU)  # x* (m), written at the end of every step
         self.xd_ref = np.zeros(NU)  # ẋ* (m/s)
         self.u = np.zeros(NU)  # held acceleration (m/s²)
-        self._target = np.zeros(NU)  # last valid target (m)
+        self._target = (0.0, 0.0, 0.0)  # last valid target (m)
         self._has_target = False
-        self._tmp = np.zeros(NU)
-        self._z = np.zeros(NX)  # |ξ| / in_scale
         self._h = self.period_s
         self._half_h2 = 0.5 * self.period_s ** 2
         self._tick = 0  # ticks since the last μ_0 evaluation
@@ -82,6 +85,9 @@ class ReferencePlanner:
         else:
             self.xd_ref[:] = xd_meas
         self.u.fill(0.0)
+        self._x = tuple(self.x_ref.tolist())
+        self._xd = tuple(self.xd_ref.tolist())
+        self._u = (0.0, 0.0, 0.0)
         self._tick = 0
         self.active = True
 
@@ -94,48 +100,82 @@ class ReferencePlanner:
         """One loop tick: returns (x* [3] m, ẋ* [3] m/s, u [3] m/s²) at the end of this tick.
 
         ``target`` (m) is the newest target position, ``x_meas`` (m) the measured hand (and ``xd_meas`` its
-        velocity, used only when re-syncing). The returned arrays are internal buffers, overwritten next tick.
+        velocity, used only when re-syncing), float arrays [3]. The returned arrays are internal buffers,
+        overwritten next tick.
         """
         if not self.active:
             self.reset(x_meas, xd_meas)
-        tmp = self._tmp
-        np.subtract(x_meas, self.x_ref, out=tmp)
-        if float(np.dot(tmp, tmp)) > self._resync2:
+        m0, m1, m2 = x_meas.tolist()
+        x0, x1, x2 = self._x
+        d0 = m0 - x0
+        d1 = m1 - x1
+        d2 = m2 - x2
+        if d0 * d0 + d1 * d1 + d2 * d2 > self._resync2:
             self.reset(x_meas, xd_meas)
             self.resyncs += 1
-        if math.isfinite(float(np.dot(target, target))):
-            self._target[:] = target
+            x0, x1, x2 = self._x
+        v0, v1, v2 = self._xd
+        t = target.tolist()
+        if math.isfinite(t[0] * t[0] + t[1] * t[1] + t[2] * t[2]):
+            self._target = t
             self._has_target = True
         else:
             self.bad_targets += 1
         if self._tick == 0:
             if self._has_target:
-                np.subtract(self._target, self.x_ref, out=self._xi_pos)
-                np.negative(self.xd_ref, out=self._xi_vel)
+                t0, t1, t2 = self._target
+                xi = [t0 - x0, -v0, t1 - x1, -v1, t2 - x2, -v2]
             else:  # no valid target yet: hold still where the reference is
-                self._xi_pos.fill(0.0)
-                np.negative(self.xd_ref, out=self._xi_vel)
-            np.divide(self._xi, self._hi, out=self._z)
-            np.abs(self._z, out=self._z)
-            if self._z.max() > 1.0:  # outside the trained box: clip to it
-                np.clip(self._xi, self._lo, self._hi, out=self._xi)
+                xi = [0.0, -v0, 0.0, -v1, 0.0, -v2]
+            # outside the trained box (|ξ_j| / in_scale_j > 1; NaN compares False, as in numpy): clip to it
+            box = self._in_scale
+            if (abs(xi[0]) / box[0] > 1.0 or abs(xi[1]) / box[1] > 1.0 or abs(xi[2]) / box[2] > 1.0
+                    or abs(xi[3]) / box[3] > 1.0 or abs(xi[4]) / box[4] > 1.0 or abs(xi[5]) / box[5] > 1.0):
+                for j in range(NX):
+                    if xi[j] > box[j]:
+                        xi[j] = box[j]
+                    elif xi[j] < -box[j]:
+                        xi[j] = -box[j]
                 self.clipped += 1
-            u = self.u
-            u[:] = self._mu0.evaluate()
-            xd, cap = self.xd_ref, self._vcap
-            for j in range(NU):  # speed cap: never accelerate beyond the trained velocity range
-                if (xd[j] >= cap and u[j] > 0.0) or (xd[j] <= -cap and u[j] < 0.0):
-                    u[j] = 0.0
-                    self.speed_capped += 1
+            self._xi[:] = xi
+            u0, u1, u2 = self._mu0_eval()
+            cap = self._vcap  # speed cap: never accelerate beyond the trained velocity range
+            if (v0 >= cap and u0 > 0.0) or (v0 <= -cap and u0 < 0.0):
+                u0 = 0.0
+                self.speed_capped += 1
+            if (v1 >= cap and u1 > 0.0) or (v1 <= -cap and u1 < 0.0):
+                u1 = 0.0
+                self.speed_capped += 1
+            if (v2 >= cap and u2 > 0.0) or (v2 <= -cap and u2 < 0.0):
+                u2 = 0.0
+                self.speed_capped += 1
+            self._u = (u0, u1, u2)
             self.planner_steps += 1
-        # Exact zero-order-hold integration over one tick h: x += h ẋ + h²/2 u, ẋ += h u.
-        np.multiply(self.xd_ref, self._h, out=tmp)
-        self.x_ref += tmp
-        np.multiply(self.u, self._half_h2, out=tmp)
-        self.x_ref += tmp
-        np.multiply(self.u, self._h, out=tmp)
-        self.xd_ref += tmp
+        else:
+            u0, u1, u2 = self._u
+        # Exact zero-order-hold integration over one tick h: x += h ẋ + h²/2 u, ẋ += h u (the same float
+        # operations, in the same order, as the array form x += ẋ·h; x += u·h²/2; ẋ += u·h).
+        h = self._h
+        c = self._half_h2
+        x0 = x0 + v0 * h + u0 * c
+        x1 = x1 + v1 * h + u1 * c
+        x2 = x2 + v2 * h + u2 * c
+        v0 += u0 * h
+        v1 += u1 * h
+        v2 += u2 * h
+        self._x = (x0, x1, x2)
+        self._xd = (v0, v1, v2)
+        xr, xdr, ur = self.x_ref, self.xd_ref, self.u
+        xr[0] = x0
+        xr[1] = x1
+        xr[2] = x2
+        xdr[0] = v0
+        xdr[1] = v1
+        xdr[2] = v2
+        ur[0] = u0
+        ur[1] = u1
+        ur[2] = u2
         self._tick += 1
         if self._tick >= self.ticks_per_step:
             self._tick = 0
-        return self.x_ref, self.xd_ref, self.u
+        return xr, xdr, ur
