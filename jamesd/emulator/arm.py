@@ -170,6 +170,31 @@ def ensure_mimic_equalities(spec: mujoco.MjSpec, mimics: list[tuple[str, str, fl
     return added
 
 
+def can_collide(m: mujoco.MjModel) -> bool:
+    """Whether any contact is possible: an explicit pair, or two geoms whose contype/conaffinity bits match."""
+    if m.npair:
+        return True
+    for g1 in range(m.ngeom):
+        for g2 in range(g1 + 1, m.ngeom):
+            if (m.geom_contype[g1] & m.geom_conaffinity[g2]) or (m.geom_contype[g2] & m.geom_conaffinity[g1]):
+                return True
+    return False
+
+
+def skip_unused_features(m: mujoco.MjModel) -> None:
+    """Turn off per-step work that cannot change this model's result (about 15 % of ``mj_step``).
+
+    * collision detection (``mjDSBL_CONTACT``) when no contact is possible (the URDF has no collision geoms);
+    * constraint island discovery (``mjDSBL_ISLAND``): the arm is one or two kinematic trees with a handful of
+      constraint rows (friction, mimic equalities, hard stops), solved as one problem instead of per island;
+      the same solution to the solver's tolerance (``tests/test_emulator.py`` compares both).
+    """
+    flags = mujoco.mjtDisableBit.mjDSBL_ISLAND
+    if not can_collide(m):
+        flags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    m.opt.disableflags |= int(flags)
+
+
 class ArmPhysics:
     """MuJoCo model + data of the arm, stepped 1 ms at a time by the emulator.
 
@@ -211,6 +236,7 @@ class ArmPhysics:
         self._configure(spec)
         self.model = spec.compile()
         m = self.model
+        skip_unused_features(m)
         self.data = mujoco.MjData(m)
         names = [j.name for j in self.joints]
         self._jid = [self._joint_id(n) for n in names]
@@ -389,6 +415,24 @@ class ArmPhysics:
         if pwm != self._pwm[i]:
             self._pwm[i] = pwm
             self._ctrl[i] = pwm / PWM_MODULUS
+
+    def set_drives(self, pwm: Sequence[int], bridge: Sequence[bool]) -> None:
+        """Every joint's PWM (counts) and H-bridge state for the next step, in joint order (as :meth:`set_drive`).
+
+        One call per 1 ms cycle: the common case (bridge unchanged) writes ``ctrl`` only where the PWM changed.
+        """
+        last_pwm = self._pwm
+        last_bridge = self._bridge
+        ctrl = self._ctrl
+        for i in range(len(last_pwm)):
+            on = bridge[i]
+            if on != last_bridge[i]:
+                self.set_drive(i, pwm[i], on)
+                continue
+            p = pwm[i] if on else 0
+            if p != last_pwm[i]:
+                last_pwm[i] = p
+                ctrl[i] = p / PWM_MODULUS
 
     def step(self) -> None:
         """Advance the physics by one step (1 ms)."""

@@ -17,6 +17,7 @@ Two ways to run it:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import math
@@ -72,6 +73,25 @@ class EmulatorStats:
     skipped_ms: int = 0
 
 
+class TxMessage(can.Message):
+    """A frame the emulator sends: a :class:`can.Message` whose deep copy is cheap.
+
+    python-can's ``virtual`` bus deep-copies every frame once per receiving bus object, and
+    ``Message.__deepcopy__`` copies the data bytearray through :func:`copy.deepcopy`, ≈10 µs a frame on this VM;
+    this copy is the same plain :class:`can.Message` (every field of python-can's own ``__deepcopy__``, a new
+    data bytearray) at a fraction of the cost. Other interfaces never copy it.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> can.Message:
+        return can.Message(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
+                           is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,
+                           is_error_frame=self.is_error_frame, channel=copy.deepcopy(self.channel, memo),
+                           dlc=self.dlc, data=bytearray(self.data), is_fd=self.is_fd, is_rx=self.is_rx,
+                           bitrate_switch=self.bitrate_switch, error_state_indicator=self.error_state_indicator)
+
+
 class Emulator:
     """The emulated boards and arm on a python-can bus.
 
@@ -115,17 +135,21 @@ class Emulator:
                                 additional_info=f"jamesd emulator board {addr}")
             for addr in robot.boards
         }
-        # wiring: per board, the joint index of axis 0 and axis 1 (-1 = no joint on that channel)
+        # wiring: per board, the joint index of axis 0 and axis 1; a channel without a joint gets the spare
+        # index nj, one past the joints, whose encoder reads 0 and whose PWM goes nowhere (no branch per cycle)
+        nj = len(robot.joints)
         self._wiring: list[tuple[BoardFirmware, int, int]] = []
         for addr, board in self.boards.items():
-            j = [-1, -1]
+            j = [nj, nj]
             for idx, jc in enumerate(robot.joints):
                 if jc.board == addr:
                     j[jc.channel] = idx
             self._wiring.append((board, j[0], j[1]))
-        ticks = self.arm.encoder_ticks()
+        self._drive_pwm = [0] * (nj + 1)  # per joint (+ the spare): the boards' PWM of this cycle, counts
+        self._drive_on = [False] * (nj + 1)  # per joint (+ the spare): H-bridge on
+        ticks = [*self.arm.encoder_ticks(), 0]
         for board, j0, j1 in self._wiring:
-            board.set_encoders(ticks[j0] if j0 >= 0 else 0, ticks[j1] if j1 >= 0 else 0)
+            board.set_encoders(ticks[j0], ticks[j1])
         self.stats = EmulatorStats()
         self._ms = 0
         self._debt_ms = 0.0
@@ -221,30 +245,35 @@ class Emulator:
             events.popleft()[1]()
         arm = self.arm
         ticks = arm.encoder_ticks()
+        ticks.append(0)  # the spare channel's encoder
         if self._stuck:
             for j, frozen in self._stuck.items():
                 ticks[j] = frozen
         currents = None
-        send = self._send
+        drive_pwm = self._drive_pwm
+        drive_on = self._drive_on
         for board, j0, j1 in self._wiring:
             if board.mask & 0x08 and board.counter == 3:
                 if currents is None:
                     currents = arm.motor_currents_ma()
+                    currents.append(0)  # the spare channel's current
                 a0, a1 = board.axes
-                a0.current = currents[j0] if j0 >= 0 else 0
-                a1.current = currents[j1] if j1 >= 0 else 0
-            pwm, frames = board.tick_1ms((ticks[j0] if j0 >= 0 else 0, ticks[j1] if j1 >= 0 else 0))
+                a0.current = currents[j0]
+                a1.current = currents[j1]
+            pwm, frames = board.tick_1ms((ticks[j0], ticks[j1]))
             bridge = board.bridge
-            if j0 >= 0:
-                arm.set_drive(j0, pwm[0], bridge[0])
-            if j1 >= 0:
-                arm.set_drive(j1, pwm[1], bridge[1])
+            drive_pwm[j0] = pwm[0]
+            drive_pwm[j1] = pwm[1]
+            drive_on[j0] = bridge[0]
+            drive_on[j1] = bridge[1]
             if frames:
                 if board.address in self._silent:
                     self.stats.silenced += len(frames)
                 else:
+                    send = self._send
                     for ident, data in frames:
                         send(ident, data)
+        arm.set_drives(drive_pwm, drive_on)
         if self._delayed:
             self._release_delayed(ms)
         arm.step()
@@ -271,7 +300,7 @@ class Emulator:
 
     def _transmit(self, ident: int, data: bytes) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=ident, data=data, is_extended_id=False))
+            self.bus.send(TxMessage(arbitration_id=ident, data=data, is_extended_id=False))
         except can.CanError as exc:
             self.stats.tx_errors += 1
             if self.stats.tx_errors == 1:

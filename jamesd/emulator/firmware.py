@@ -75,6 +75,7 @@ SYNCHRO_STEPS = 5  # CAN_SYNCHRO_STEPS: the slot counter cycles 0..4, one frame 
 DEFAULT_MAX_POSITION = 5000  # ticks, ±, until SET_MIN/MAX_POSITION
 DEFAULT_MAX_VELOCITY = 0x7FFF
 INPOSITION_THRESHOLD = 60  # ticks (MOTION_DONE)
+_INPOS_LOW = -INPOSITION_THRESHOLD
 PWM_MODULUS = 1333  # counts = 100 % duty
 G2_VEL_TIMEOUT_MS = 2000
 G2_STATUS_PERIOD_MS = 5000
@@ -144,6 +145,9 @@ class _Axis:
         "ilim",
         "in_position",
         "integral",
+        "k3",
+        "k4",
+        "k5",
         "kd",
         "ki",
         "ko",
@@ -209,6 +213,10 @@ class _Axis:
         self.x0 = 0
         self.xf = 0
         self.dx0 = 0
+        # the quintic's integer coefficients 10d-6v, 15d-8v, 6d-3v (d = xf - x0, v = dx0), set per move
+        self.k3 = 0
+        self.k4 = 0
+        self.k5 = 0
         self.prev_a = 0
         self.tf = 0.0
         self.curtf = 0.0
@@ -219,19 +227,15 @@ class _Axis:
 
     def _p5f(self, t: float) -> float:
         """Minimum-jerk displacement from x0 at normalised time t, with the initial velocity dx0 (normalised)."""
-        d = self.xf - self.x0
-        v = self.dx0
         t3 = t * t * t
-        return v * t + t3 * (10 * d - 6 * v) - t3 * t * (15 * d - 8 * v) + t3 * t * t * (6 * d - 3 * v)
+        return self.dx0 * t + t3 * self.k3 - t3 * t * self.k4 + t3 * t * t * self.k5
 
     def current_vel(self) -> int:
         """The running trajectory's velocity (ticks/ms, truncated), 0 when it has ended."""
         if self.ended or self.curtf == 0 or self.curtf >= 1.0 - self.stepf:
             return 0
         t = self.curtf
-        d = self.xf - self.x0
-        v = self.dx0
-        dv = v + 3 * t * t * (10 * d - 6 * v) - 4 * t ** 3 * (15 * d - 8 * v) + 5 * t ** 4 * (6 * d - 3 * v)
+        dv = self.dx0 + 3 * t * t * self.k3 - 4 * t ** 3 * self.k4 + 5 * t ** 4 * self.k5
         return int(dv / self.tf)
 
     def init_trajectory(self, current: int, final: int, speed: int) -> None:
@@ -244,7 +248,11 @@ class _Axis:
         self.xf = final
         tf = 100.0 * abs(final - current) / float(abs(speed))  # ms (CONTROLLER_PERIOD 1)
         self.tf = tf
-        self.dx0 = int(dx0 * tf)
+        self.dx0 = v = int(dx0 * tf)
+        d = final - current
+        self.k3 = 10 * d - 6 * v
+        self.k4 = 15 * d - 8 * v
+        self.k5 = 6 * d - 3 * v
         if tf < 1:
             self.abort_trajectory(final)
             self.stepf = 0.0
@@ -452,7 +460,8 @@ class BoardFirmware:
         self._axis_cycle(a1, encoder_ticks[1], 1)
         if self.mask:
             self._broadcast(out)
-        self.counter = self.counter + 1 if self.counter < SYNCHRO_STEPS - 1 else 0
+        c = self.counter + 1
+        self.counter = c if c < SYNCHRO_STEPS else 0
         return self.pwm, out
 
     def raise_fault(self, axis: int, bits: int) -> None:
@@ -481,9 +490,11 @@ class BoardFirmware:
     def _axis_cycle(self, a: _Axis, ticks: int, i: int) -> None:
         """One axis of the cycle: encoder, speed/accel, in-position, desired + PID, saturation, PWM.
 
-        The hot path of the emulator (2 boards x 2 axes x 1 kHz), so compute_pid2 is inlined: e = desired -
-        position saturated to int16; P = (e*kp)>>kr, D = (Δe*kd)>>kr, I += sat16((e*ki)>>kr) with the
-        sign-symmetric shift; out = P + D + I + ko, then ENFORCE_LIMITS (:meth:`_saturate`).
+        The hot path of the emulator (2 boards x 2 axes x 1 kHz), so the POSITION trajectory step
+        (:meth:`_Axis.step_trajectory` + :meth:`_Axis.clamp_desired`), compute_pid2 and ENFORCE_LIMITS
+        (:meth:`_saturate`) are inlined here with each attribute read once: e = desired - position saturated to
+        int16; P = (e*kp)>>kr, D = (Δe*kd)>>kr, I += sat16((e*ki)>>kr) with the sign-symmetric shift;
+        out = P + D + I + ko; anti-windup against TLIM, integral clamped to ±ILIM, output to ±TLIM.
         """
         pos = ticks + a.enc_offset
         if not -0x8000_0000 <= pos <= 0x7FFF_FFFF:
@@ -499,20 +510,30 @@ class BoardFirmware:
         a.accel = accel
         mode = a.mode
         if mode == MODE_POSITION:
-            if a.ended:
-                desired = a.xf  # step_trajectory() of an ended trajectory
-                if desired != a.desired:
-                    previous = a.desired
-                    a.desired = desired
-                    a.clamp_desired(previous)
-                    desired = a.desired
-                a.prev_a = a.xf
-            else:
-                previous = a.desired
-                a.desired = a.step_trajectory()
-                a.clamp_desired(previous)
-                desired = a.desired
-            a.in_position = a.ended and -INPOSITION_THRESHOLD < pos - a.set_point < INPOSITION_THRESHOLD
+            previous = a.desired
+            if a.ended:  # holding: step_trajectory() of an ended trajectory is its end point
+                desired = a.prev_a = a.xf
+                ended = True
+            else:  # _Axis._advance + step_trajectory, same arithmetic
+                curtf = a.curtf
+                stepf = a.stepf
+                ended = False
+                if curtf == 0:
+                    a.curtf = stepf
+                    desired = a.prev_a = a.x0
+                elif curtf < 1.0 - stepf:
+                    desired = a.prev_a = int(a._p5f(curtf)) + a.x0
+                    a.curtf = curtf + stepf
+                else:
+                    a.ended = ended = True
+                    desired = a.xf
+            if desired != previous:  # check_desired_within_limits (a no-op when desired did not move)
+                if desired < a.min_pos and desired < previous:
+                    desired = a.min_pos
+                elif desired > a.max_pos and desired > previous:
+                    desired = a.max_pos
+                a.desired = desired
+            a.in_position = ended and _INPOS_LOW < pos - a.set_point < INPOSITION_THRESHOLD
         elif mode in (MODE_VELOCITY, MODE_MIXED, MODE_DIRECT):
             a.in_position = False
             if self.g2 and mode != MODE_DIRECT:
@@ -544,6 +565,7 @@ class BoardFirmware:
         d = (e - error_old) * a.kd
         d = d >> kr if d >= 0 else -((-d) >> kr)
         ki = a.ki
+        integral = a.integral
         if ki:
             ie = e * ki
             ie = ie >> kr if ie >= 0 else -((-ie) >> kr)
@@ -551,13 +573,32 @@ class BoardFirmware:
                 ie = 32767
             elif ie < -32768:
                 ie = -32768
-            a.integral += ie
-        ko = a.ko
-        pd = p + d + ko
+            integral += ie
+        pd = p + d + a.ko
         a.pd = pd
-        self._saturate(a, pd + a.integral)
-        self.bridge[i] = a.pad
-        self.pwm[i] = a.pid if a.pad else 0
+        # ENFORCE_LIMITS, as _saturate(a, pd + integral)
+        out = pd + integral
+        tlim = a.tlim
+        if out > tlim:
+            if ki:
+                integral = tlim - pd
+            pid = tlim
+        elif out < -tlim:
+            if ki:
+                integral = -tlim - pd
+            pid = -tlim
+        else:
+            pid = out if -32768 <= out <= 32767 else _wrap16(out)
+        ilim = a.ilim
+        if integral >= ilim:
+            integral = ilim
+        elif integral < -ilim:
+            integral = -ilim
+        a.integral = integral
+        a.pid = pid
+        pad = a.pad
+        self.bridge[i] = pad
+        self.pwm[i] = pid if pad else 0
 
     @staticmethod
     def _saturate(a: _Axis, out: int) -> None:
