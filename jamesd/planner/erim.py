@@ -87,11 +87,18 @@ class Chain:
     ``loss_grad(theta, xi0, grad)`` runs the forward phase and the backward recursion and writes ∂J̄/∂θ (J̄ = the
     batch-mean cost) into ``grad``; buffers are reused between calls, so one Chain serves one batch size.
 
-    Speed (one step is ~13 numpy calls per stage, dominated by call overhead and exp): tanh is evaluated as
-    ``tanh(a) = 2σ(2a) − 1`` with the logistic σ (numpy's float64 tanh is not vectorised on this class of CPU and
-    costs ~3× more than exp), and the biases, the factors 2 and the affine map from σ to tanh are folded into
-    augmented weight matrices, so a stage's forward pass is product, σ, product, σ, dynamics. ``dtype=float32``
-    runs the chain in single precision (parameters, optimiser and gradients stay float64): ~1.3× faster here.
+    Speed: one step is a few small numpy calls per stage, so call overhead and exp set its time. The buffers are
+    feature-major (``[features, B]`` per stage), so every per-stage operand is a block of contiguous rows (BLAS and
+    the ufuncs run on contiguous memory). tanh is evaluated as ``tanh(a) = 2σ(2a) − 1`` with the logistic
+    σ(z) = 1/(1 + e^{−z}) (numpy's float64 tanh is not vectorised on this class of CPU and costs ~3× more than
+    exp), and the biases, the factors 2 and the affine map from σ to tanh are folded into augmented weight
+    matrices, so a stage's forward pass is product, σ, product, σ, dynamics; the backward recursion is four calls
+    per stage (see :meth:`loss_grad`). ``dtype=float32`` runs the chain in single precision (parameters, optimiser
+    and gradients stay float64): ~1.3× faster here.
+
+    Per-stage rows of ``R[i]`` (stage i's forward values, B columns):
+    ``[s2_i (3) | 1 | ξ_i (6) | s1_i (ν) | 1]`` with s1 = σ(2 a1) = (1 + h)/2 of the hidden layer
+    (a1 = K ξ/s + k, h = tanh a1) and s2 = σ(2 a2) = (1 + t)/2 of the output layer (a2 = C h + b, u = U t).
     """
 
     def __init__(self, p: Preset, batch: int, dtype: type = np.float64) -> None:
@@ -99,80 +106,101 @@ class Chain:
         self.dtype = dt = np.dtype(dtype)
         self.B = B = int(batch)
         N, nu = p.N, p.nu
+        self._rows = (slice(0, NU), NU, slice(NU + 1, NU + 1 + NX), slice(NU + 1 + NX, NU + 1 + NX + nu))
         A, Bm = step_matrices(p.dt)
-        UBT = p.U * Bm.T  # [3, 6]
-        # Z[i] = [ξ_i | 1 | s2_i] with s2 = σ(2 a2) = (1 + t)/2 and u = U t = U (2 s2 − 1), so that
-        # ξ_{i+1} = ξ_i A^T + u B^T = Z[i] M with M = [A^T; −Σ_j U B^T_j; 2 U B^T] (row vectors).
-        self.M = np.vstack([A.T, -UBT.sum(axis=0, keepdims=True), 2.0 * UBT]).astype(dt)  # [10, 6]
-        self.UB = np.ascontiguousarray(p.U * Bm, dtype=dt)  # [6, 3]: ∂ξ_{i+1}/∂t_i
+        UB = p.U * Bm  # [6, 3]: ∂ξ_{i+1}/∂t_i
         self.inv_scale = 1.0 / p.in_scale
         W = state_weights(p)
         self.W = W.astype(dt)  # [N, 6]: W[i] weighs ξ_{i+1}
-        self.Z = np.zeros(dtype=dt, shape=(N + 1, B, NX + 1 + NU))
-        self.Z[:, :, NX] = 1.0
-        self.X = self.Z[:, :, :NX]  # ξ_0..ξ_N (view)
-        self.S2 = self.Z[:N, :, NX + 1:]  # σ(2 a2) of stages 0..N-1 (view)
-        self.S1 = np.zeros(dtype=dt, shape=(N, B, nu + 1))  # [σ(2 a1) | 1] of the hidden layers
-        self.S1[:, :, nu] = 1.0
-        self.H = np.zeros(dtype=dt, shape=(N, B, nu))  # h = tanh(a1), a1 = K ξ/s + k (after backward)
-        self.T = np.zeros(dtype=dt, shape=(N, B, NU))  # output tanh t; u = U t (after cost() or backward)
-        self._W1 = np.zeros(dtype=dt, shape=(N, NX + 1, nu))  # ±2 [(K/s)^T; k]
-        self._W2 = np.zeros(dtype=dt, shape=(N, nu + 1, NU))  # 2 [2 C^T; b − C 1]
+        # Forward (row blocks of R[i], see the class docstring):
+        #   −2 a1_i = W1[i] @ R[i, 3:10]   ([1; ξ_i]),        W1[i] = −2 [k_i | K_i/s]
+        #   −2 a2_i = W2[i] @ R[i, 10:]    ([s1_i; 1]),       W2[i] = −2 [2C_i | b_i − C_i 1]
+        #   ξ_{i+1} = MT @ R[i, 0:10]      ([s2_i; 1; ξ_i]),  MT = [2 UB | −UB 1 | A]  (u = U(2 s2 − 1))
+        # and σ(z) = 1 / (1 + exp(−z)) in place (exp(−z) = inf gives σ = 0 exactly).
+        self.R = np.zeros(dtype=dt, shape=(N + 1, NU + 1 + NX + nu + 1, B))
+        self.R[:, NU, :] = 1.0
+        self.R[:, -1, :] = 1.0
+        self.MT = np.hstack([2.0 * UB, -UB.sum(axis=1, keepdims=True), A]).astype(dt)  # [6, 10]
+        self._W1 = np.zeros(dtype=dt, shape=(N, nu, 1 + NX))
+        self._W2 = np.zeros(dtype=dt, shape=(N, NU, nu + 1))
         self._C = np.zeros(dtype=dt, shape=(N, NU, nu))  # C in the chain's dtype
-        # L[i] = [λ_{i+1} | ∂J/∂a1_i | ξ_i] and Mb[i] = [A; K_i/s; 2 W_{i-1}] give λ_i = L[i] Mb[i] in one product.
-        self.L = np.zeros(dtype=dt, shape=(N, B, NX + nu + NX))
-        self.DA1 = self.L[:, :, NX:NX + nu]  # ∂J/∂a1 (view)
-        self.Mb = np.zeros(dtype=dt, shape=(N, NX + nu + NX, NX))
-        self.Mb[:, :NX, :] = A
+        self.S1 = self.R[:N, NU + 1 + NX:NU + 1 + NX + nu, :]  # s1 of stages 0..N-1 (view [N, ν, B])
+        self.S2 = self.R[:N, :NU, :]  # s2 of stages 0..N-1 (view [N, 3, B])
+        # Backward: rows of LT[i] = [g_i (3) | λ_{i+1} (6) | ∂J/∂a1_i (ν) | ξ_i (6) | ∂c/∂t_{i−1} (3)] with
+        # g_i = ∂J/∂t_i = UB^T λ_{i+1} + ∂c/∂t_i. One product G[i] @ LT[i, 3:] gives [g_{i−1}; λ_i], since
+        # λ_i = A^T λ_{i+1} + (K_i/s)^T ∂J/∂a1_i + 2 W_{i−1} ξ_i (no state cost on ξ_0) and
+        # g_{i−1} = UB^T λ_i + ∂c/∂t_{i−1}.
+        o_da, o_xi, o_gt = NX, NX + nu, NX + nu + NX  # column offsets in G (rows of LT[i, 3:])
+        self.LT = np.zeros(dtype=dt, shape=(N, NU + NX + nu + NX + NU, B))
+        self.DA1 = self.LT[:, NU + NX:NU + NX + nu, :]  # ∂J/∂a1 (view [N, ν, B])
+        self.G = np.zeros(dtype=dt, shape=(N, NU + NX, NX + nu + NX + NU))
+        self.G[:, NU:, :NX] = A.T
+        self.G[:, :NU, :NX] = UB.T @ A.T
+        self.G[1:, :NU, o_gt:] = np.eye(NU)
         for i in range(1, N):
-            self.Mb[i, NX + nu:, :] = np.diag(2.0 * W[i - 1])
-        self.DA2 = np.zeros(dtype=dt, shape=(N, B, NU))  # ∂J/∂a2
-        self.lam0 = np.zeros(dtype=dt, shape=(B, NX))  # λ_0 = ∂J/∂ξ_0 (per sample) after loss_grad
-        self._tmp3 = np.zeros(dtype=dt, shape=(B, NU))
-        self._tmp_nu = np.zeros(dtype=dt, shape=(B, nu))
-        self._gT = np.zeros(dtype=dt, shape=(N, B, NU))
-        self._dT = np.zeros(dtype=dt, shape=(N, B, NU))
-        self._dH = np.zeros(dtype=dt, shape=(N, B, nu))
+            self.G[i, NU:, o_xi:o_gt] = np.diag(2.0 * W[i - 1])
+            self.G[i, :NU, o_xi:o_gt] = UB.T * (2.0 * W[i - 1])
+        self._o_da = o_da
+        self._KsUB = np.zeros(dtype=dt, shape=(N * nu, NU))  # rows (K_i/s) UB, for G[:, :3, o_da:o_xi]
+        self.UBs = (self.inv_scale[:, None] * UB).astype(dt)  # diag(1/s) UB [6, 3]
+        self.UBT = np.ascontiguousarray(UB.T, dtype=dt)  # [3, 6]
+        self._C4T = np.zeros(dtype=dt, shape=(N, nu, NU))  # 4 C_i^T: tanh' = 1 − h² = 4 s1 (1 − s1)
+        self.DA2 = np.zeros(dtype=dt, shape=(N, NU, B))  # ∂J/∂a2
+        self.TT = np.zeros(dtype=dt, shape=(N, NU, B))  # output tanh t; u = U t (after cost() or backward)
+        self._gT = np.zeros(dtype=dt, shape=(N, NU, B))  # ∂c/∂t
+        self._dT = np.zeros(dtype=dt, shape=(N, NU, B))  # 1 − t²
+        self._dH4 = np.zeros(dtype=dt, shape=(N, nu, B))  # s1 (1 − s1) = (1 − h²)/4
+        self._lam = np.zeros(dtype=dt, shape=(NU + NX, B))  # [g_{−1} (unused) | λ_0]
+        self._G1 = np.zeros(dtype=dt, shape=(N, nu, 1 + NX))  # ∂J/∂a1 [1; ξ]^T summed over the batch
+        self._G2 = np.zeros(dtype=dt, shape=(N, NU, nu + 1))  # ∂J/∂a2 [s1; 1]^T summed over the batch
+        self.X = self.R[:, NU + 1:NU + 1 + NX, :].transpose(0, 2, 1)  # ξ_0..ξ_N [N+1, B, 6] (view)
+        self.T = self.TT.transpose(0, 2, 1)  # t [N, B, 3] (view; filled by cost() or loss_grad())
+        self.lam0 = self._lam[NU:].T  # λ_0 = ∂J/∂ξ_0 per sample [B, 6] after loss_grad (view)
+        # Per-stage views of the persistent buffers, built once (indexing costs ~0.2 µs a time in the stage loops).
+        R, LT = self.R, self.LT
+        self._fwd_views = [(self._W1[i], R[i, NU:NU + 1 + NX], R[i, NU + 1 + NX:NU + 1 + NX + nu], self._W2[i],
+                            R[i, NU + 1 + NX:], R[i, :NU], R[i, :NU + 1 + NX], R[i + 1, NU + 1:NU + 1 + NX])
+                           for i in range(N)]
+        self._bwd_views = [(LT[i, :NU], self._dT[i], self.DA2[i], self._C4T[i], self.DA1[i], self._dH4[i],
+                            self.G[i], LT[i, NU:], LT[i - 1, :NU + NX] if i > 0 else self._lam)
+                           for i in range(N - 1, -1, -1)]
 
     def forward(self, theta: np.ndarray, xi0: np.ndarray) -> None:
-        """Unroll the chain from xi0 [B, 6]; fills X (ξ_0..ξ_N) and the activations."""
+        """Unroll the chain from xi0 [B, 6]; fills R (ξ_0..ξ_N and the activations)."""
         p = self.p
         nu = p.nu
         K, k, C, b = unpack(theta, p.N, nu)
         W1, W2 = self._W1, self._W2
-        single = self.dtype == np.float32
-        g = -2.0 if single else 2.0  # W1 gives −2 a1 for the exp form, +2 a1 for expit
-        np.multiply(K.transpose(0, 2, 1), g * self.inv_scale[:, None], out=W1[:, :NX, :])
-        np.multiply(k, g, out=W1[:, NX, :])
-        np.multiply(C.transpose(0, 2, 1), 4.0, out=W2[:, :nu, :])
+        np.multiply(K, -2.0 * self.inv_scale, out=W1[:, :, 1:])
+        np.multiply(k, -2.0, out=W1[:, :, 0])
+        np.multiply(C, -4.0, out=W2[:, :, :nu])
         np.copyto(self._C, C, casting="same_kind")
-        np.sum(self._C, axis=2, out=W2[:, nu, :])
-        np.subtract(b, W2[:, nu, :], out=W2[:, nu, :])
-        W2[:, nu, :] *= 2.0
-        Z, S1, M = self.Z, self.S1, self.M
-        Z[0, :, :NX] = xi0
-        with np.errstate(over="ignore"):  # exp(−2 a1) = inf gives σ = 0 exactly
-            for i in range(p.N):
-                s1 = S1[i, :, :nu]
-                np.matmul(Z[i, :, :NX + 1], W1[i], out=s1)
-                if single:  # σ(2 a1) = 1 / (1 + exp(−2 a1)): float32 exp is vectorised, expit is not
-                    np.exp(s1, out=s1)
-                    s1 += 1.0
-                    np.reciprocal(s1, out=s1)
-                else:
-                    _expit(s1, out=s1)
-                s2 = Z[i, :, NX + 1:]
-                np.matmul(S1[i], W2[i], out=s2)
-                _expit(s2, out=s2)
-                np.matmul(Z[i], M, out=Z[i + 1, :, :NX])
+        np.sum(self._C, axis=2, out=W2[:, :, nu])
+        np.subtract(W2[:, :, nu], b, out=W2[:, :, nu])
+        W2[:, :, nu] *= 2.0  # −2 (b − C 1)
+        self.R[0, self._rows[2], :] = xi0.T
+        MT = self.MT
+        # np.dot: ~0.7 µs less call overhead than np.matmul on these 2-D blocks (outputs are C-contiguous rows).
+        with np.errstate(over="ignore"):  # exp(−z) = inf gives σ(z) = 0 exactly
+            for w1, one_xi, s1, w2, h1, s2, z, xi_next in self._fwd_views:
+                np.dot(w1, one_xi, out=s1)
+                np.exp(s1, out=s1)
+                s1 += 1.0
+                np.reciprocal(s1, out=s1)
+                np.dot(w2, h1, out=s2)
+                np.exp(s2, out=s2)
+                s2 += 1.0
+                np.reciprocal(s2, out=s2)
+                np.dot(MT, z, out=xi_next)
 
     def cost(self) -> np.ndarray:
         """Per-sample cost J [B] of the last forward pass."""
         p = self.p
-        np.multiply(self.S2, 2.0, out=self.T)
-        self.T -= 1.0
-        ctrl = (p.alpha * 2.0 / p.beta) * _logcosh(0.5 * p.beta * p.U * self.T).sum(axis=(0, 2))
-        state = np.einsum("nbj,nj,nbj->b", self.X[1:], self.W, self.X[1:])
+        np.multiply(self.S2, 2.0, out=self.TT)
+        self.TT -= 1.0
+        ctrl = (p.alpha * 2.0 / p.beta) * _logcosh(0.5 * p.beta * p.U * self.TT).sum(axis=(0, 1))
+        XT = self.R[1:, self._rows[2], :]
+        state = np.einsum("njb,nj,njb->b", XT, self.W, XT)
         return ctrl + state
 
     def loss_grad(self, theta: np.ndarray, xi0: np.ndarray, grad: np.ndarray,
@@ -185,48 +213,55 @@ class Chain:
         N, nu = p.N, p.nu
         self.forward(theta, xi0)
         K = unpack(theta, N, nu)[0]
-        C = self._C
-        X, H, T, L, Mb = self.X, self.H, self.T, self.L, self.Mb
-        gT, dT, dH = self._gT, self._dT, self._dH
+        R, LT, G, TT, DA1, DA2 = self.R, self.LT, self.G, self.TT, self.DA1, self.DA2
+        gT, dT, dH4, C4T = self._gT, self._dT, self._dH4, self._C4T
+        r_xi = self._rows[2]
+        o_da = self._o_da
         # Stage-local derivatives for all stages at once.
-        np.multiply(self.S2, 2.0, out=T)
-        T -= 1.0  # t = 2 s2 − 1
-        np.multiply(T, p.beta * p.U, out=gT)
+        np.multiply(self.S2, 2.0, out=TT)
+        TT -= 1.0  # t = 2 s2 − 1
+        np.multiply(TT, p.beta * p.U, out=gT)
         _expit(gT, out=gT)
         gT -= 0.5
         gT *= 2.0 * p.alpha * p.U  # ∂c/∂t = U α tanh(β u / 2) = U α (2σ(β u) − 1)
         if weights is not None:  # every source of the recursion scales with the sample's weight
-            gT *= weights[None, :, None]
-        np.multiply(T, T, out=dT)
+            gT *= weights
+        np.multiply(TT, TT, out=dT)
         np.subtract(1.0, dT, out=dT)  # tanh' of the output layer
-        np.multiply(self.S1[:, :, :nu], 2.0, out=H)
-        H -= 1.0  # h = 2 s1 − 1
-        np.multiply(H, H, out=dH)
-        np.subtract(1.0, dH, out=dH)  # tanh' of the hidden layer
-        np.multiply(K, self.inv_scale, out=Mb[:, NX:NX + nu, :])
-        L[:, :, NX + nu:] = X[:N]
-        np.multiply(X[N], 2.0 * self.W[N - 1], out=L[N - 1, :, :NX])  # λ_N = ∂h_N/∂ξ_N
+        np.multiply(self.S1, self.S1, out=dH4)
+        np.subtract(self.S1, dH4, out=dH4)  # s1 (1 − s1): tanh' of the hidden layer / 4
+        np.multiply(self._C.transpose(0, 2, 1), 4.0, out=C4T)
+        # G[i]'s parameter blocks: (K_i/s)^T for λ_i and UB^T (K_i/s)^T for g_{i−1}.
+        np.multiply(K.transpose(0, 2, 1), self.inv_scale[:, None], out=G[:, NU:, o_da:o_da + nu])
+        np.matmul(K.reshape(N * nu, NX), self.UBs, out=self._KsUB)
+        G[:, :NU, o_da:o_da + nu] = self._KsUB.reshape(N, nu, NU).transpose(0, 2, 1)
+        # The sources: ξ_i (state cost through G) and ∂c/∂t_{i−1} in LT, λ_N = ∂h_N/∂ξ_N.
+        LT[:, NU + NX + nu:NU + NX + nu + NX, :] = R[:N, r_xi, :]
+        LT[1:, NU + NX + nu + NX:, :] = gT[:N - 1]
+        lamN = LT[N - 1, NU:NU + NX, :]
+        np.multiply(R[N, r_xi, :], 2.0 * self.W[N - 1][:, None], out=lamN)
         if weights is not None:
-            L[:, :, NX + nu:] *= weights[None, :, None]
-            L[N - 1, :, :NX] *= weights[:, None]
-        tmp3, tmp_nu, DA2, DA1 = self._tmp3, self._tmp_nu, self.DA2, self.DA1
-        for i in range(N - 1, -1, -1):
-            np.matmul(L[i, :, :NX], self.UB, out=tmp3)  # λ_{i+1} ∂f/∂t_i
-            tmp3 += gT[i]
-            np.multiply(tmp3, dT[i], out=DA2[i])
-            np.dot(DA2[i], C[i], out=tmp_nu)
-            np.multiply(tmp_nu, dH[i], out=DA1[i])
-            np.matmul(L[i], Mb[i], out=L[i - 1, :, :NX] if i > 0 else self.lam0)
+            LT[:, NU + NX + nu:NU + NX + nu + NX, :] *= weights
+            lamN *= weights
+        gN = LT[N - 1, :NU, :]
+        np.matmul(self.UBT, lamN, out=gN)
+        gN += gT[N - 1]  # g_{N−1} = UB^T λ_N + ∂c/∂t_{N−1}
+        for g, dt_i, da2, c4t, da1, dh4, Gi, src, out in self._bwd_views:  # i = N-1, ..., 0
+            np.multiply(g, dt_i, out=da2)
+            np.dot(c4t, da2, out=da1)
+            da1 *= dh4
+            np.dot(Gi, src, out=out)
+        # ∂J̄/∂θ for all stages: ∂J/∂a1 [1; ξ]^T gives (k, K/s), ∂J/∂a2 [s1; 1]^T gives (C with h = 2 s1 − 1, b).
         gK, gk, gC, gb = unpack(grad, N, nu)
         inv_b = 1.0 / self.B
-        np.matmul(DA1.transpose(0, 2, 1), X[:N], out=gK)
-        gK *= self.inv_scale * inv_b
-        np.sum(DA1, axis=1, out=gk)
-        gk *= inv_b
-        np.matmul(DA2.transpose(0, 2, 1), H, out=gC)
-        gC *= inv_b
-        np.sum(DA2, axis=1, out=gb)
-        gb *= inv_b
+        G1, G2 = self._G1, self._G2
+        np.matmul(DA1, R[:N, NU:NU + 1 + NX, :].transpose(0, 2, 1), out=G1)
+        np.multiply(G1[:, :, 1:], self.inv_scale * inv_b, out=gK)
+        np.multiply(G1[:, :, 0], inv_b, out=gk)
+        np.matmul(DA2, R[:N, NU + 1 + NX:, :].transpose(0, 2, 1), out=G2)
+        np.multiply(G2[:, :, nu], inv_b, out=gb)
+        np.multiply(G2[:, :, :nu], 2.0 * inv_b, out=gC)
+        gC -= gb[:, :, None]  # ∂J/∂a2 h^T = 2 ∂J/∂a2 s1^T − ∂J/∂a2 1 1^T
 
 
 def _logcosh(x: np.ndarray) -> np.ndarray:
