@@ -41,6 +41,10 @@ import numpy as np
 
 from jamesd.can.bus import CanBus
 from jamesd.can.protocol import (
+    I16_MAX,
+    I16_MIN,
+    I32_MAX,
+    I32_MIN,
     BootloaderRequest,
     Codec,
     Command,
@@ -51,9 +55,7 @@ from jamesd.can.protocol import (
     Reply,
     StatusBroadcast,
     VelocityBroadcast,
-    position_move_speed,
     velocity_move_accel,
-    velocity_move_velocity,
 )
 from jamesd.can.tables import ProtocolTables, load_tables
 from jamesd.config import CanConfig, LoopConfig, RobotConfig
@@ -93,6 +95,21 @@ then drives the real joint at full PWM through its range: it never sees it arriv
 every scenario of tests/faults the longest healthy interval "saturated without moving 0.1°" was 39 ms."""
 _FEEDBACK_BROADCASTS = ("POSITION", "PID_VAL", "STATUS", "VELOCITY")
 _G1_BOARD_TYPE_2DC = 2
+# kinds of the per-identifier fast path of BoardDriver.poll (one per feedback broadcast; STATUS with G2's modes)
+_FAST_POSITION, _FAST_VELOCITY, _FAST_PID, _FAST_STATUS, _FAST_STATUS_MODES = range(5)
+# the payload fields the fast path reads, by position (the codec's general decoder reads the same positions)
+_FAST_FIELDS = {
+    _FAST_POSITION: ("POSITION", ("position0", "position1")),
+    _FAST_VELOCITY: ("VELOCITY", ("speed0", "speed1")),
+    _FAST_PID: ("PID_VAL", ("pid0", "pid1")),
+    _FAST_STATUS: ("STATUS", ("fault0", "reserved1", "fault1", "reserved3", "can_status", "board_status")),
+    _FAST_STATUS_MODES: ("STATUS", ("fault0", "mode0", "fault1", "mode1", "can_status", "board_status")),
+}
+
+
+def _floats(x: np.ndarray) -> list[float]:
+    """``x`` as a list of Python numbers: one ``tolist`` call, then scalar math on 4 joints beats numpy calls."""
+    return x.tolist() if type(x) is np.ndarray else [float(v) for v in x]
 
 
 def _replan_ratio(tau: float) -> float:
@@ -280,6 +297,17 @@ class BoardDriver:
         self._max_ticks = [math.floor(hi) for _, hi in lim]
         self._targets = [(j.board, j.channel) for j in robot.joints]
         self.feedback = Feedback(n, self.boards)
+        fb = self.feedback
+        # element stores through a memoryview cost half a numpy __setitem__ and write the same memory (hot path)
+        self._q_mv, self._qdot_mv, self._ticks_mv = memoryview(fb.q), memoryview(fb.qdot), memoryview(fb.ticks)
+        self._pid_mv, self._fault_mv, self._mode_mv = memoryview(fb.pid), memoryview(fb.fault), memoryview(fb.mode)
+        self._rx_mv, self._position_mv = memoryview(fb.last_rx), memoryview(fb.last_position)
+        self._age_mv, self._position_age_mv = memoryview(fb.age_s), memoryview(fb.position_age_s)
+        self._can_status_mv, self._board_status_mv = memoryview(fb.can_status), memoryview(fb.board_status)
+        # POSITION_MOVE targets are clamped to these (Table I, inside int32: the boards' position field); floats:
+        # a float compares with a float twice as fast as with an int, and integral floats round to the same ticks
+        self._cmd_lo = [float(min(max(x, I32_MIN), I32_MAX)) for x in self._min_ticks]
+        self._cmd_hi = [float(min(max(x, I32_MIN), I32_MAX)) for x in self._max_ticks]
         self.info: dict[int, BoardInfo] = {}
         self.generation = ""
         self.mode = ""
@@ -290,12 +318,51 @@ class BoardDriver:
         # POSITION_MOVE speed per joint speed for the loop period (set_command_period)
         self.lookahead_s = can_cfg.lookahead_s  # effective T_look (s); see set_command_period
         self._replan_gain = replan_speed_factor(LoopConfig().period_ms * 1e-3, can_cfg.lookahead_s)
-        self._probe = Codec("g2", robot.pc_address, boards=self.boards, tables=self.tables)
-        self.codec = self._probe
         self._replies: dict[tuple[int, int], Reply] = {}
         self._vel_per_s = 1000.0
         self._acc_ticks = self._enc * can_cfg.accel_deg_s2
         self._acc_wire = [velocity_move_accel(float(x), robot.vel_shift) for x in self._acc_ticks]
+        self._vel_wire_per_tick_s = (1 << robot.vel_shift) / 1000.0  # VELOCITY_MOVE units per tick/s
+        self._probe = Codec("g2", robot.pc_address, boards=self.boards, tables=self.tables)
+        self.codec = self._probe
+
+    @property
+    def codec(self) -> Codec:
+        """The codec of the boards' generation (before fingerprinting: the G2 probe codec)."""
+        return self._codec
+
+    @codec.setter
+    def codec(self, codec: Codec) -> None:
+        self._codec = codec
+        self._build_fast_paths(codec)
+
+    def _build_fast_paths(self, codec: Codec) -> None:
+        """The per-tick tables of ``codec``: feedback handlers by identifier and preallocated command frames.
+
+        ``_fast`` maps the identifier of each feedback broadcast of a board whose two channels are joints to
+        (kind, payload length, unpack, board index, joint of channel 0, joint of channel 1). ``_pos_frames`` /
+        ``_vel_frames`` hold one POSITION_MOVE / VELOCITY_MOVE frame per joint whose payload :meth:`command`
+        rewrites in place: python-can's interfaces copy or serialise a frame inside ``send`` (virtual deep-copies
+        it, SocketCAN and udp_multicast pack it into bytes) and the recording writes it before ``send`` returns.
+        """
+        gen = codec.gen
+        fast: dict[int, tuple[int, int, Callable[[bytes | bytearray], tuple[int, ...]], int, int, int]] = {}
+        for bi, board in enumerate(self.boards):
+            i0, i1 = self._joint_at.get((board, 0)), self._joint_at.get((board, 1))
+            if i0 is None or i1 is None:
+                continue  # a board with one joint: its frames take the general path
+            for kind, (name, fields) in _FAST_FIELDS.items():
+                spec = gen.broadcasts.get(name)
+                if spec is None or spec.variable_length or spec.payload.fields[:len(fields)] != fields:
+                    continue
+                if name == "STATUS" and (len(spec.payload.fields) == 8) != (kind == _FAST_STATUS_MODES):
+                    continue  # the general decoder tells G2's STATUS (with modes) by its 8 fields
+                fast[codec.broadcast_id(board, name)] = (kind, spec.length, spec.payload.struct.unpack, bi, i0, i1)
+        self._fast = fast
+        self._pos_frames = [codec.position_move(board, ch, 0.0, 1) for board, ch in self._targets]
+        self._vel_frames = [codec.velocity_move(board, ch, 0, 1) for board, ch in self._targets]
+        self._pack_position_move = codec.position_move_payload.pack_into
+        self._pack_velocity_move = codec.velocity_move_payload.pack_into
 
     # ---------------------------------------------------------------------------------------------------------
     # bring-up
@@ -448,20 +515,64 @@ class BoardDriver:
     # per tick
 
     def poll(self, now: float) -> Feedback:
-        """Drain every received frame (non-blocking) into :attr:`feedback`; ages are relative to ``now`` (s)."""
+        """Drain every received frame (non-blocking) into :attr:`feedback`; ages are relative to ``now`` (s).
+
+        The feedback broadcasts of our boards (the ~12 frames of a tick) take a fast path: one dict lookup by
+        identifier, the codec's checks (data frame, standard identifier, exact length), one unpack, and the same
+        updates and counters as :meth:`_handle`. Every other frame (replies, bootloader, OVERFLOW, foreign or
+        malformed frames) goes through the codec's general decoder and :meth:`_handle`.
+        """
         recv = self.bus.recv
+        fast = self._fast
+        take = self._take_position
+        rx = self._rx_mv
+        n = 0  # frames decoded by the fast path (counted once, below)
         while (msg := recv(0.0)) is not None:
-            self._handle(msg, now)
+            entry = fast.get(msg.arbitration_id)
+            data = msg.data
+            if (entry is None or len(data) != entry[1] or msg.is_extended_id or msg.is_remote_frame
+                    or msg.is_error_frame):
+                self._handle(msg, now)
+                continue
+            kind, _, unpack, bi, i0, i1 = entry
+            v = unpack(data)
+            n += 1
+            rx[bi] = now
+            if kind == _FAST_POSITION:
+                ok0 = take(i0, v[0])
+                if take(i1, v[1]) and ok0:  # an implausible reading does not count as fresh feedback
+                    self._position_mv[bi] = now
+            elif kind == _FAST_VELOCITY:
+                qdot, vel, a = self._qdot_mv, self._vel_per_s, self._a
+                qdot[i0] = v[0] * vel / a[i0]
+                qdot[i1] = v[1] * vel / a[i1]
+            elif kind == _FAST_PID:
+                pid = self._pid_mv
+                pid[i0] = v[0]
+                pid[i1] = v[1]
+            else:  # STATUS: fault0 (mode0) fault1 (mode1) can board
+                fault, mode = self._fault_mv, self._mode_mv
+                fault[i0] = v[0]
+                fault[i1] = v[2]
+                mode[i0] = v[1] if kind == _FAST_STATUS_MODES else -1
+                mode[i1] = v[3] if kind == _FAST_STATUS_MODES else -1
+                self._can_status_mv[bi] = v[4]
+                self._board_status_mv[bi] = v[5]
         fb = self.feedback
-        np.subtract(now, fb.last_rx, out=fb.age_s)
-        np.subtract(now, fb.last_position, out=fb.position_age_s)
+        if n:
+            fb.frames += n
+            self._codec.decoded += n
+        age, position_age, last_position = self._age_mv, self._position_age_mv, self._position_mv
+        for k in range(len(age)):  # two boards: scalar stores beat two numpy calls
+            age[k] = now - rx[k]
+            position_age[k] = now - last_position[k]
         if self.enabled:
             self._watch_stall(now)
         return fb
 
     def _watch_stall(self, now: float) -> None:
         """The stall watchdog (:data:`STALL_S`); sets ``feedback.stalled`` (latched)."""
-        pid = self.feedback.pid.tolist()
+        pid = self._pid_mv
         measured, since = self._measured, self._sat_since
         for i in range(len(pid)):
             if abs(pid[i]) < self._stall_pwm[i]:
@@ -480,36 +591,71 @@ class BoardDriver:
         :meth:`set_command_period`, blended to 1 below :data:`CREEP_SPEED_DEG_S`);
         velocity mode: VELOCITY_MOVE ``qdot``. A non-finite joint value holds that joint (counted in
         :attr:`bad_commands`). Returns the number of frames the bus accepted.
+
+        The frames are preallocated per joint and rewritten in place (see :meth:`_build_fast_paths`); the wire
+        values are those of :meth:`Codec.position_move` / :meth:`Codec.velocity_move` with
+        :func:`position_move_speed` / :func:`velocity_move_velocity`, with the rounding inlined (scalar math).
         """
         if not self.enabled:
             return 0
+        qs, vs = _floats(q), _floats(qdot)
+        a, b, measured = self._a, self._b, self._measured
+        isfinite = math.isfinite
+        for i in range(len(self._targets)):
+            if not (isfinite(qs[i]) and isfinite(vs[i])):
+                self.bad_commands += 1
+                qs[i], vs[i] = (measured[i] - b[i]) / a[i], 0.0
+        sent = self._position_moves(qs, vs) if self.mode == "position" else self._velocity_moves(vs)
+        self.last_command_time = now
+        return sent
+
+    def _position_moves(self, qs: list[float], vs: list[float]) -> int:
+        """Send POSITION_MOVE per joint for finite ``qs`` (rad) and ``vs`` (rad/s); frames the bus accepted."""
         sent = 0
         look = self.lookahead_s
         a, b, measured = self._a, self._b, self._measured
-        lo, hi = self._min_ticks, self._max_ticks
-        shift = self.robot.vel_shift
-        codec = self.codec
-        send = self.bus.send
-        position = self.mode == "position"
+        lo, hi = self._cmd_lo, self._cmd_hi
         cap = self._speed_cap
         gain = self._replan_gain
         inv_creep = _INV_CREEP_RAD_S
-        for i, (board, ch) in enumerate(self._targets):
-            qi, vi = float(q[i]), float(qdot[i])
-            if not (math.isfinite(qi) and math.isfinite(vi)):
-                self.bad_commands += 1
-                qi, vi = (measured[i] - b[i]) / a[i], 0.0
-            if position:
-                target = a[i] * (qi + vi * look) + b[i]
-                target = lo[i] if target < lo[i] else (hi[i] if target > hi[i] else target)
-                speed = min(max(abs(vi * a[i]), abs(target - measured[i]) / look), cap[i])
-                creep = abs(vi) * inv_creep  # r from CREEP_SPEED_DEG_S on, 1 at rest
-                speed *= gain if creep >= 1.0 else gain + (1.0 - gain) * (1.0 - creep)
-                msg = codec.position_move(board, ch, target, position_move_speed(speed))
-            else:
-                msg = codec.velocity_move(board, ch, velocity_move_velocity(vi * a[i], shift), self._acc_wire[i])
+        frames, pack, send = self._pos_frames, self._pack_position_move, self.bus.send
+        for i in range(len(frames)):
+            ai, vi = a[i], vs[i]
+            target = ai * (qs[i] + vi * look) + b[i]
+            # clamped to the limits (inside int32); a NaN, impossible for finite inputs and a != 0, would give lo
+            target = hi[i] if target > hi[i] else (target if target >= lo[i] else lo[i])
+            # speed = min(max(|vi·ai|, |target − measured|/look), cap), as comparisons: min/max calls cost 4x more
+            speed = abs(vi * ai)
+            catch_up = abs(target - measured[i]) / look
+            if catch_up > speed:
+                speed = catch_up
+            if cap[i] < speed:
+                speed = cap[i]
+            creep = abs(vi) * inv_creep  # r from CREEP_SPEED_DEG_S on, 1 at rest
+            speed *= gain if creep >= 1.0 else gain + (1.0 - gain) * (1.0 - creep)
+            field = speed / 10.0  # >= 0: wire units of 10 ticks/s, rounded half up, 1..I16_MAX (NaN: 1)
+            field = (int(field + 0.5) or 1) if field < I16_MAX else (I16_MAX if field >= I16_MAX else 1)
+            msg = frames[i]
+            pack(msg.data, 1, int(target + 0.5) if target >= 0.0 else int(target - 0.5), field)
             sent += send(msg)
-        self.last_command_time = now
+        return sent
+
+    def _velocity_moves(self, vs: list[float]) -> int:
+        """Send VELOCITY_MOVE per joint for finite ``vs`` (rad/s); frames the bus accepted."""
+        sent = 0
+        a, acc, per_tick_s = self._a, self._acc_wire, self._vel_wire_per_tick_s
+        frames, pack, send = self._vel_frames, self._pack_velocity_move, self.bus.send
+        for i in range(len(frames)):
+            x = vs[i] * a[i] * per_tick_s  # wire units, rounded half away from zero, int16-saturated (NaN: 0)
+            if x >= I16_MAX:
+                v = I16_MAX
+            elif x <= I16_MIN:
+                v = I16_MIN
+            else:
+                v = (int(x + 0.5) if x >= 0.0 else int(x - 0.5)) if x == x else 0
+            msg = frames[i]
+            pack(msg.data, 1, v, acc[i])
+            sent += send(msg)
         return sent
 
     def set_speed_limit(self, qd_max_rad_s: float) -> None:
@@ -632,7 +778,8 @@ class BoardDriver:
     # frame handling (hot path)
 
     def _handle(self, msg: can.Message, now: float) -> object:
-        m = self.codec.decode(msg)
+        """Decode ``msg`` with the codec's general decoder and take it into :attr:`feedback` (or a reply)."""
+        m = self._codec.decode(msg)
         fb = self.feedback
         if type(m) is Rejected:
             fb.rejected += 1
@@ -680,14 +827,15 @@ class BoardDriver:
         """Take one POSITION reading; False (counted in ``implausible``) when it jumps more than
         :data:`POSITION_JUMP_DEG` from the joint's previous accepted reading."""
         i = self._joint_at.get((board, ch))
-        if i is None:
-            return True
-        fb = self.feedback
+        return True if i is None else self._take_position(i, ticks)
+
+    def _take_position(self, i: int, ticks: int) -> bool:
+        """Take joint ``i``'s POSITION reading ``ticks``; False (counted) when implausible (see :meth:`_axis`)."""
         if self._seen[i] and abs(ticks - self._measured[i]) > self._jump_ticks[i]:
-            fb.implausible += 1
+            self.feedback.implausible += 1
             return False
         self._seen[i] = True
         self._measured[i] = ticks
-        fb.ticks[i] = ticks
-        fb.q[i] = (ticks - self._b[i]) / self._a[i]
+        self._ticks_mv[i] = ticks
+        self._q_mv[i] = (ticks - self._b[i]) / self._a[i]
         return True

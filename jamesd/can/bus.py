@@ -74,7 +74,7 @@ class CanBus:
     def send(self, msg: can.Message, timeout: float | None = 0.0) -> bool:
         """Send one frame; ``False`` (counted, never raised) when the interface refuses it."""
         try:
-            self.bus.send(msg, timeout=timeout)
+            self.bus.send(msg, timeout)
         except (can.CanError, OSError, ValueError) as exc:
             self.send_errors += 1
             self.last_error = f"send: {exc}"
@@ -90,10 +90,11 @@ class CanBus:
 
     def recv(self, timeout: float | None = 0.0) -> can.Message | None:
         """Receive one frame, waiting at most ``timeout`` s (0 = non-blocking); ``None`` when there is none."""
-        deadline = None if timeout is None else time.monotonic() + timeout
+        # a deadline only matters when an echo is dropped from a waiting receive (no clock read at timeout 0)
+        deadline = time.monotonic() + timeout if timeout else None
         while True:
             try:
-                msg = self.bus.recv(timeout=timeout)
+                msg = self.bus.recv(timeout)
             except (can.CanError, OSError, ValueError) as exc:
                 self.recv_errors += 1
                 self.last_error = f"recv: {exc}"

@@ -296,6 +296,11 @@ class Codec:
             raise ValueError("the tables' POSITION_MOVE/VELOCITY_MOVE layouts differ from the codec's fast path")
         self._s_pos = self._pos_move.request.struct
         self._s_vel = self._vel_move.request.struct
+        #: the POSITION_MOVE / VELOCITY_MOVE payloads after data[0]: (int32 ticks, int16 speed) and (int16 velocity,
+        #: int16 acceleration), for rewriting a preallocated frame in place (``pack_into(msg.data, 1, a, b)``; no
+        #: saturation: the caller passes values already in their wire ranges)
+        self.position_move_payload: struct.Struct = self._s_pos
+        self.velocity_move_payload: struct.Struct = self._s_vel
         # requests/replies by code: list of 128 for O(1) lookup without hashing
         self._by_code: list[CommandSpec | None] = [None] * (self._code_mask + 1)
         for spec in self.gen.commands.values():
@@ -324,6 +329,14 @@ class Codec:
     def command_id(self, board: int) -> int:
         """Identifier of a polling command to ``board``: class 0, source = PC, destination = board."""
         return (self._class_poll << 8) | (self.pc_address << 4) | (board & 0xF)
+
+    def broadcast_id(self, board: int, name: str) -> int:
+        """Identifier of ``board``'s periodic broadcast ``name``: class 1, source = board, low nibble = type.
+
+        Raises:
+            KeyError: this generation has no broadcast ``name``.
+        """
+        return (self._class_periodic << 8) | ((board & 0xF) << 4) | self.gen.broadcast(name).type
 
     def encode(self, name: str, board: int, channel: int = 0, *values: int) -> can.Message:
         """A polling command frame; checks the board, channel and every value against the tables.
@@ -385,7 +398,7 @@ class Codec:
         """A periodic broadcast of ``board`` (for emulators and tests); variable types take one ``bytes``."""
         b = self.gen.broadcast(name)
         self._check_target(board, 0)
-        aid = (self._class_periodic << 8) | (board << 4) | b.type
+        aid = self.broadcast_id(board, name)
         if b.variable_length:
             if len(values) != 1 or not isinstance(values[0], bytes | bytearray) or len(values[0]) > 8:
                 raise ValueError(f"{name}: expects one bytes value of at most 8 bytes")
