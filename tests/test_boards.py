@@ -11,15 +11,19 @@ import itertools
 import math
 import struct
 import threading
+from collections import deque
 from collections.abc import Iterator
+from pathlib import Path
 
 import can
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from jamesd.can.boards import CREEP_SPEED_DEG_S, BoardDriver, BoardError, commands_sent, replan_speed_factor
 from jamesd.can.bus import CanBus
-from jamesd.can.protocol import Codec, Command
+from jamesd.can.protocol import Codec, Command, position_move_speed, velocity_move_accel, velocity_move_velocity
 from jamesd.config import CanConfig, LoopConfig, RobotConfig
 
 _channels = itertools.count()
@@ -474,3 +478,188 @@ def test_lookahead_is_lengthened_to_a_steady_replan_at_long_periods(channel: str
     with pytest.raises(ValueError):
         driver.set_command_period(0.0)
     bus.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The per-tick fast paths (poll's per-identifier handlers, command's preallocated frames) against the general
+# decoder and encoders they replace: same feedback, counters and wire bytes on golden vectors and Hypothesis input.
+
+ROBOT = RobotConfig()
+VECTORS = Path(__file__).resolve().parents[1] / "firmware_proto" / "vectors"
+_FEEDBACK_IDS = [0x100 | b << 4 | t for b in ROBOT.boards for t in (1, 2, 3, 7)]  # POSITION PID_VAL STATUS VELOCITY
+_FB_ARRAYS = ("q", "qdot", "ticks", "pid", "fault", "mode", "last_rx", "last_position", "age_s", "position_age_s",
+              "can_status", "board_status", "stalled")
+_FB_COUNTERS = ("frames", "rejected", "overflows", "foreign_commands", "implausible")
+
+
+class _ListBus:
+    """A bus stub: hands out queued frames; keeps (id, bytes) of every frame sent (copied: frames are reused)."""
+
+    def __init__(self) -> None:
+        self.rx: deque[can.Message] = deque()
+        self.tx: list[tuple[int, bytes]] = []
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        return self.rx.popleft() if self.rx else None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> bool:
+        self.tx.append((msg.arbitration_id, bytes(msg.data)))
+        return True
+
+
+def _stub_driver(gen: str, fast: bool = True, **can_kw: object) -> BoardDriver:
+    """A driver of generation ``gen`` on a stub bus, enabled (the stall watchdog runs); ``fast=False`` empties the
+    per-identifier table so that every frame goes through the codec's general decoder (the reference)."""
+    d = BoardDriver(_ListBus(), ROBOT, CanConfig(**can_kw))  # type: ignore[arg-type]
+    d._set_generation(gen)
+    d.enabled = True
+    if not fast:
+        d._fast = {}
+    return d
+
+
+def _state(d: BoardDriver) -> tuple[object, ...]:
+    fb = d.feedback
+    return ({k: getattr(fb, k).tolist() for k in _FB_ARRAYS}, {k: getattr(fb, k) for k in _FB_COUNTERS},
+            d.codec.decoded, list(d.codec.rejected), dict(d._replies))
+
+
+def _poll_both(pair: tuple[BoardDriver, BoardDriver], frames: list[can.Message], now: float) -> None:
+    for d in pair:
+        d.bus.rx.extend(frames)  # type: ignore[attr-defined]
+        d.poll(now)
+    assert _state(pair[0]) == _state(pair[1])
+
+
+def test_fast_path_table_covers_the_four_feedback_broadcasts_of_every_board() -> None:
+    for gen in ("g1", "g2"):
+        d = _stub_driver(gen)
+        assert sorted(d._fast) == sorted(_FEEDBACK_IDS)
+        for aid, entry in d._fast.items():
+            assert entry[1] == d.codec.gen.broadcasts_by_type[aid & 0xF].length
+
+
+@pytest.mark.parametrize("gen", ["g1", "g2"])
+@pytest.mark.parametrize("log", sorted(VECTORS.glob("*.log")), ids=lambda p: p.stem)
+def test_fast_path_equals_the_general_decoder_on_every_golden_vector(gen: str, log: Path) -> None:
+    frames = list(can.CanutilsLogReader(str(log)))
+    pair = (_stub_driver(gen), _stub_driver(gen, fast=False))
+    for k, f in enumerate(frames):  # frame by frame, then all of them in one poll
+        _poll_both(pair, [f], 1.0 + 0.01 * k)
+    _poll_both(pair, frames, 2.0)
+    if log.stem.endswith("broadcasts"):
+        assert any(f.arbitration_id in pair[0]._fast for f in frames)  # the fast path did take frames
+
+
+_BASE_TICKS = [-60000, 120000, 40000, -200000]
+
+
+@st.composite
+def _frames(draw: st.DrawFn) -> can.Message:
+    """Mostly well-formed feedback broadcasts of our boards (ticks around a base: some jumps are implausible, PID
+    around the stall threshold), the rest any frame: any identifier, length and flags."""
+    if draw(st.integers(0, 3)):
+        aid = draw(st.sampled_from(_FEEDBACK_IDS))
+        board, t = aid >> 4 & 0xF, aid & 0xF
+        j = 0 if board == ROBOT.boards[0] else 2
+        if t == 1:
+            data = struct.pack("<ii", *(_BASE_TICKS[j + k] + draw(st.integers(-3000, 3000)) for k in (0, 1)))
+        elif t == 2:
+            n = draw(st.sampled_from((2, 4)))  # G1 pid0 pid1, G2 also the duty cycles (the other gives a reject)
+            data = struct.pack("<" + "h" * n, *draw(st.lists(st.integers(-1400, 1400), min_size=n, max_size=n)))
+        elif t == 3:
+            data = draw(st.binary(min_size=6, max_size=8))
+        else:
+            data = struct.pack("<hhhh", *draw(st.lists(st.integers(-0x8000, 0x7FFF), min_size=4, max_size=4)))
+        return can.Message(arbitration_id=aid, data=data, is_extended_id=False)
+    aid = draw(st.sampled_from(_FEEDBACK_IDS) | st.integers(0, 0x7FF))
+    return can.Message(arbitration_id=aid, data=draw(st.binary(max_size=8)), is_extended_id=draw(st.booleans()),
+                       is_remote_frame=draw(st.booleans()), is_error_frame=draw(st.booleans()), check=False)
+
+
+@settings(max_examples=300, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+@given(gen=st.sampled_from(("g1", "g2")),
+       ticks=st.lists(st.tuples(st.lists(_frames(), max_size=8), st.floats(0.0, 0.08)), min_size=1, max_size=12))
+def test_fast_path_equals_the_general_decoder_on_any_frames(gen: str,
+                                                            ticks: list[tuple[list[can.Message], float]]) -> None:
+    pair = (_stub_driver(gen), _stub_driver(gen, fast=False))
+    now = 1.0
+    for frames, dt in ticks:
+        now += dt
+        _poll_both(pair, frames, now)
+
+
+def _reference_frames(d: BoardDriver, qdot: list[float], q: list[float], qd_max: float,
+                      period: float) -> tuple[list[tuple[int, bytes]], int]:
+    """What command() must send, from its documented formulas and the codec's general encoders; and the number
+    of non-finite joints."""
+    look = d.lookahead_s
+    gain = replan_speed_factor(period, look)
+    frames, bad = [], 0
+    for i, j in enumerate(ROBOT.joints):
+        a, b = j.sign * j.encoder * 180.0 / math.pi, (j.offset + j.zero) * j.encoder
+        measured = int(d.feedback.ticks[i])
+        qi, vi = q[i], qdot[i]
+        if not (math.isfinite(qi) and math.isfinite(vi)):
+            bad += 1
+            qi, vi = (measured - b) / a, 0.0
+        if d.mode == "position":
+            lo, hi = _limits(ROBOT)[i]
+            target = min(max(a * (qi + vi * look) + b, lo), hi)
+            speed = min(max(abs(vi * a), abs(target - measured) / look), abs(qd_max * a))
+            creep = abs(vi) / math.radians(CREEP_SPEED_DEG_S)
+            speed *= gain if creep >= 1.0 else gain + (1.0 - gain) * (1.0 - creep)
+            msg = d.codec.position_move(j.board, j.channel, target, position_move_speed(speed))
+        else:
+            accel = velocity_move_accel(j.encoder * d.cfg.accel_deg_s2, ROBOT.vel_shift)
+            msg = d.codec.velocity_move(j.board, j.channel, velocity_move_velocity(vi * a, ROBOT.vel_shift), accel)
+        frames.append((msg.arbitration_id, bytes(msg.data)))
+    return frames, bad
+
+
+_JOINT_VALUE = st.one_of(st.floats(-3.0, 3.0), st.floats(-1e6, 1e6), st.floats(allow_nan=True, allow_infinity=True))
+
+
+@settings(max_examples=400, deadline=None, database=None)
+@given(mode=st.sampled_from((("g1", "position"), ("g2", "position"), ("g2", "velocity"))),
+       q=st.lists(_JOINT_VALUE, min_size=4, max_size=4), qdot=st.lists(_JOINT_VALUE, min_size=4, max_size=4),
+       ticks=st.lists(st.integers(-400000, 400000), min_size=4, max_size=4),
+       qd_max=st.floats(0.01, 10.0), period=st.floats(0.002, 0.05))
+def test_command_frames_equal_the_general_encoders(mode: tuple[str, str], q: list[float], qdot: list[float],
+                                                    ticks: list[int], qd_max: float, period: float) -> None:
+    gen, command_mode = mode
+    d = _stub_driver(gen, command_mode=command_mode)
+    d.set_speed_limit(qd_max)
+    d.set_command_period(period)
+    d.bus.rx.extend(d.codec.encode_broadcast("POSITION", b, ticks[k], ticks[k + 1])  # type: ignore[attr-defined]
+                    for k, b in ((0, ROBOT.boards[0]), (2, ROBOT.boards[1])))
+    d.poll(0.5)
+    want, bad = _reference_frames(d, qdot, q, qd_max, period)
+    for _ in range(2):  # the second call rewrites the same preallocated frames
+        d.bus.tx.clear()  # type: ignore[attr-defined]
+        assert d.command(np.array(qdot), np.array(q), now=1.0) == 4
+        assert d.bus.tx == want  # type: ignore[attr-defined]
+    assert d.bad_commands == 2 * bad
+
+
+def test_reused_command_frames_are_recorded_and_delivered_as_sent(tmp_path: Path, channel: str) -> None:
+    rec = tmp_path / "cmd.log"
+    peer = can.Bus(interface="virtual", channel=channel)
+    bus = CanBus(can.Bus(interface="virtual", channel=channel), record=rec)
+    d = BoardDriver(bus, ROBOT, CanConfig())
+    d._set_generation("g1")
+    d.enabled = True
+    mid = np.radians([(j.q_min + j.q_max) / 2 for j in ROBOT.joints])
+    sent = []
+    for k, q in enumerate((mid, mid + 0.1)):
+        ref = _stub_driver("g1")
+        assert d.command(np.full(4, 0.05), q, now=1.0 + k) == 4
+        ref.command(np.full(4, 0.05), q, now=1.0 + k)
+        sent += ref.bus.tx  # type: ignore[attr-defined]
+    bus.close()
+    got = []
+    while (m := peer.recv(0.0)) is not None:
+        got.append((m.arbitration_id, bytes(m.data)))
+    peer.shutdown()
+    logged = [(f.arbitration_id, bytes(f.data)) for f in can.CanutilsLogReader(str(rec))]
+    assert got == logged == sent and len(sent) == 8 and sent[:4] != sent[4:]

@@ -71,6 +71,19 @@ def test_own_echoes_are_dropped_when_the_interface_loops_them_back() -> None:
     peer.shutdown()
 
 
+def test_a_non_blocking_receive_skips_our_echoes_to_the_next_frame() -> None:
+    raw = can.Bus(interface="virtual", channel="bus-echo-nb", receive_own_messages=True)
+    peer = can.Bus(interface="virtual", channel="bus-echo-nb")
+    bus = CanBus(raw, drop_own_echo=True)
+    bus.send(can.Message(arbitration_id=0x00B, data=b"\x01", is_extended_id=False))
+    peer.send(can.Message(arbitration_id=0x0B0, data=b"\x02", is_extended_id=False))
+    got = bus.recv(0.0)
+    assert got is not None and got.arbitration_id == 0x0B0 and bus.echoes == 1
+    assert bus.recv(0.0) is None and bus.received == 1
+    bus.close()
+    peer.shutdown()
+
+
 def test_board_filters_pass_only_our_boards_frames() -> None:
     peer = can.Bus(interface="virtual", channel="bus-filt")
     with open_bus(_cfg("bus-filt"), filters=board_filters([11, 12], pc_address=0)) as bus:
