@@ -251,6 +251,8 @@ class ArmPhysics:
         self._tick_a = [j.sign * math.degrees(1.0) * j.encoder for j in self.joints]
         self._tick_b = [(j.offset + j.zero) * j.encoder for j in self.joints]
         self._enc_terms = list(zip(self._tick_a, self._tick_b, self._enc_qadr, strict=True))
+        # per joint (qpos address, a, b): its encoder reads floor(a * qpos_view[address] + b) ticks
+        self.encoder_terms: list[tuple[int, float, float]] = [(adr, a, b) for a, b, adr in self._enc_terms]
         self._gain = [mot.duty_gain(j) for mot, j in zip(self.motors, self.joints, strict=True)]
         self._bemf = [mot.back_emf_damping(j) for mot, j in zip(self.motors, self.joints, strict=True)]
         # motor-shaft speed per joint speed, signed like the encoder (board = sign * model)
@@ -260,6 +262,7 @@ class ArmPhysics:
         self._ctrl = self.data.ctrl
         self._qpos = self.data.qpos
         self._qvel = self.data.qvel
+        self.qpos_view = memoryview(self.data.qpos)  # MuJoCo's qpos (rad), read per element without numpy
         self.reset(start)
         if self.options.elastic:
             self._tune_tendons()

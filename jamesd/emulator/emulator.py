@@ -135,20 +135,23 @@ class Emulator:
                                 additional_info=f"jamesd emulator board {addr}")
             for addr in robot.boards
         }
-        # wiring: per board, the joint index of axis 0 and axis 1; a channel without a joint gets the spare
-        # index nj, one past the joints, whose encoder reads 0 and whose PWM goes nowhere (no branch per cycle)
+        # wiring, per board: [board, joint of axis 0, joint of axis 1, then per axis its encoder term (qpos
+        # address, a, b) with ticks = floor(a * qpos[address] + b), ArmPhysics.encoder_terms]. A channel without a
+        # joint gets the spare index nj, one past the joints, whose PWM goes nowhere, and the term (0, 0.0, 0):
+        # it reads 0 ticks. A stuck encoder gets (0, 0.0, frozen ticks). No branch per cycle for either.
         nj = len(robot.joints)
-        self._wiring: list[tuple[BoardFirmware, int, int]] = []
+        terms = [*self.arm.encoder_terms, (0, 0.0, 0)]
+        self._wiring: list[list[Any]] = []
         for addr, board in self.boards.items():
             j = [nj, nj]
             for idx, jc in enumerate(robot.joints):
                 if jc.board == addr:
                     j[jc.channel] = idx
-            self._wiring.append((board, j[0], j[1]))
+            self._wiring.append([board, j[0], j[1], *terms[j[0]], *terms[j[1]]])
         self._drive_pwm = [0] * (nj + 1)  # per joint (+ the spare): the boards' PWM of this cycle, counts
         self._drive_on = [False] * (nj + 1)  # per joint (+ the spare): H-bridge on
         ticks = [*self.arm.encoder_ticks(), 0]
-        for board, j0, j1 in self._wiring:
+        for board, j0, j1, *_ in self._wiring:
             board.set_encoders(ticks[j0], ticks[j1])
         self.stats = EmulatorStats()
         self._ms = 0
@@ -192,8 +195,7 @@ class Emulator:
         n = int(self._debt_ms + 1e-9)
         self._debt_ms -= n
         self._drain()
-        for _ in range(n):
-            self._cycle()
+        self._run_cycles(n)
         return n
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
@@ -225,7 +227,7 @@ class Emulator:
                     if behind_ms >= 1:
                         self.stats.late_cycles += 1
                 self._drain()
-                self._cycle()
+                self._run_cycles(1)
                 k += 1
                 if viewer is not None and now >= next_sync:
                     if not viewer.is_running():
@@ -238,47 +240,55 @@ class Emulator:
 
     # -- the cycle -------------------------------------------------------------------------------------------------
 
-    def _cycle(self) -> None:
-        ms = self._ms
-        events = self._events
-        while events and events[0][0] <= ms:
-            events.popleft()[1]()
+    def _run_cycles(self, n: int) -> None:
+        """Run ``n`` 1 ms cycles back to back: fault events -> encoders -> each board's firmware cycle (its frames
+        out) -> PWM to the motors -> delayed frames -> 1 ms of physics.
+
+        The emulator's hot loop: what does not change between cycles is looked up once per call.
+        """
         arm = self.arm
-        ticks = arm.encoder_ticks()
-        ticks.append(0)  # the spare channel's encoder
-        if self._stuck:
-            for j, frozen in self._stuck.items():
-                ticks[j] = frozen
-        currents = None
+        q = arm.qpos_view
+        floor = math.floor
+        set_drives = arm.set_drives
+        step = arm.step
+        events = self._events
+        wiring = self._wiring
         drive_pwm = self._drive_pwm
         drive_on = self._drive_on
-        for board, j0, j1 in self._wiring:
-            if board.mask & 0x08 and board.counter == 3:
-                if currents is None:
-                    currents = arm.motor_currents_ma()
-                    currents.append(0)  # the spare channel's current
-                a0, a1 = board.axes
-                a0.current = currents[j0]
-                a1.current = currents[j1]
-            pwm, frames = board.tick_1ms((ticks[j0], ticks[j1]))
-            bridge = board.bridge
-            drive_pwm[j0] = pwm[0]
-            drive_pwm[j1] = pwm[1]
-            drive_on[j0] = bridge[0]
-            drive_on[j1] = bridge[1]
-            if frames:
-                if board.address in self._silent:
-                    self.stats.silenced += len(frames)
-                else:
-                    send = self._send
-                    for ident, data in frames:
-                        send(ident, data)
-        arm.set_drives(drive_pwm, drive_on)
-        if self._delayed:
-            self._release_delayed(ms)
-        arm.step()
-        self._ms = ms + 1
-        self.stats.cycles += 1
+        stats = self.stats
+        for _ in range(n):
+            ms = self._ms
+            while events and events[0][0] <= ms:
+                events.popleft()[1]()
+            currents = None
+            for board, j0, j1, adr0, k0, b0, adr1, k1, b1 in wiring:
+                if board.mask & 0x08 and board.counter == 3:
+                    if currents is None:
+                        currents = arm.motor_currents_ma()
+                        currents.append(0)  # the spare channel's current
+                    ax0, ax1 = board.axes
+                    ax0.current = currents[j0]
+                    ax1.current = currents[j1]
+                # the two encoders, as ArmPhysics.encoder_ticks() reads them (see the wiring in __init__)
+                pwm, frames = board.tick_1ms((floor(k0 * q[adr0] + b0), floor(k1 * q[adr1] + b1)))
+                bridge = board.bridge
+                drive_pwm[j0] = pwm[0]
+                drive_pwm[j1] = pwm[1]
+                drive_on[j0] = bridge[0]
+                drive_on[j1] = bridge[1]
+                if frames:
+                    if board.address in self._silent:
+                        stats.silenced += len(frames)
+                    else:
+                        send = self._send
+                        for ident, data in frames:
+                            send(ident, data)
+            set_drives(drive_pwm, drive_on)
+            if self._delayed:
+                self._release_delayed(ms)
+            step()
+            self._ms = ms + 1
+            stats.cycles += 1
 
     def _send(self, ident: int, data: bytes) -> None:
         if self._faulty_tx:
@@ -396,7 +406,13 @@ class Emulator:
         return self.boards[addr]
 
     def _freeze(self, joint: int) -> None:
-        self._stuck[joint] = self.arm.encoder_ticks()[joint]
+        """Stuck encoder: the joint's reading stays at its present ticks (its wiring term becomes a constant)."""
+        frozen = self.arm.encoder_ticks()[joint]
+        self._stuck[joint] = frozen
+        for entry in self._wiring:
+            for axis in (0, 1):
+                if entry[1 + axis] == joint:
+                    entry[3 + 3 * axis:6 + 3 * axis] = [0, 0.0, frozen]
 
     # -- viewer ----------------------------------------------------------------------------------------------------
 

@@ -497,8 +497,9 @@ class BoardFirmware:
         out = P + D + I + ko; anti-windup against TLIM, integral clamped to ±ILIM, output to ±TLIM.
         """
         pos = ticks + a.enc_offset
-        if not -0x8000_0000 <= pos <= 0x7FFF_FFFF:
-            pos = ((pos + 0x8000_0000) & 0xFFFF_FFFF) - 0x8000_0000  # the Int32 counter wraps
+        # the Int32 counter wraps; the first test uses CPython's fast single-digit int compare (|x| < 2**30)
+        if not -0x3FFF_FFFF <= pos <= 0x3FFF_FFFF and not -0x8000_0000 <= pos <= 0x7FFF_FFFF:
+            pos = ((pos + 0x8000_0000) & 0xFFFF_FFFF) - 0x8000_0000
         speed = pos - a.position
         if not -32768 <= speed <= 32767:
             speed = _wrap16(speed)
@@ -513,7 +514,13 @@ class BoardFirmware:
             previous = a.desired
             if a.ended:  # holding: step_trajectory() of an ended trajectory is its end point
                 desired = a.prev_a = a.xf
-                ended = True
+                if desired != previous:
+                    if desired < a.min_pos and desired < previous:
+                        desired = a.min_pos
+                    elif desired > a.max_pos and desired > previous:
+                        desired = a.max_pos
+                    a.desired = desired
+                a.in_position = _INPOS_LOW < pos - a.set_point < INPOSITION_THRESHOLD
             else:  # _Axis._advance + step_trajectory, same arithmetic
                 curtf = a.curtf
                 stepf = a.stepf
@@ -527,13 +534,13 @@ class BoardFirmware:
                 else:
                     a.ended = ended = True
                     desired = a.xf
-            if desired != previous:  # check_desired_within_limits (a no-op when desired did not move)
-                if desired < a.min_pos and desired < previous:
-                    desired = a.min_pos
-                elif desired > a.max_pos and desired > previous:
-                    desired = a.max_pos
-                a.desired = desired
-            a.in_position = ended and _INPOS_LOW < pos - a.set_point < INPOSITION_THRESHOLD
+                if desired != previous:  # check_desired_within_limits (a no-op when desired did not move)
+                    if desired < a.min_pos and desired < previous:
+                        desired = a.min_pos
+                    elif desired > a.max_pos and desired > previous:
+                        desired = a.max_pos
+                    a.desired = desired
+                a.in_position = ended and _INPOS_LOW < pos - a.set_point < INPOSITION_THRESHOLD
         elif mode in (MODE_VELOCITY, MODE_MIXED, MODE_DIRECT):
             a.in_position = False
             if self.g2 and mode != MODE_DIRECT:
@@ -588,7 +595,7 @@ class BoardFirmware:
                 integral = -tlim - pd
             pid = -tlim
         else:
-            pid = out if -32768 <= out <= 32767 else _wrap16(out)
+            pid = out  # |out| <= TLIM <= 32767 here (TLIM is an int16): no int16 wrap-around needed
         ilim = a.ilim
         if integral >= ilim:
             integral = ilim
