@@ -38,6 +38,7 @@ from typing import Any, TextIO
 
 import numpy as np
 from scipy.special import expit as _expit  # the logistic ufunc σ(x) = 1/(1 + e^{-x})
+from threadpoolctl import threadpool_limits
 
 import jamesd
 from jamesd.planner import network
@@ -54,10 +55,12 @@ def n_params(N: int, nu: int) -> int:
 
 def unpack(theta: np.ndarray, N: int, nu: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Views K [N,ν,6], k [N,ν], C [N,3,ν], b [N,3] into a flat parameter (or gradient) vector."""
-    sizes = (N * nu * NX, N * nu, N * NU * nu, N * NU)
-    o = np.cumsum((0, *sizes))
-    return (theta[o[0]:o[1]].reshape(N, nu, NX), theta[o[1]:o[2]].reshape(N, nu),
-            theta[o[2]:o[3]].reshape(N, NU, nu), theta[o[3]:o[4]].reshape(N, NU))
+    o1 = N * nu * NX  # offsets with Python ints: called a few times per training step
+    o2 = o1 + N * nu
+    o3 = o2 + N * NU * nu
+    o4 = o3 + N * NU
+    return (theta[:o1].reshape(N, nu, NX), theta[o1:o2].reshape(N, nu),
+            theta[o2:o3].reshape(N, NU, nu), theta[o3:o4].reshape(N, NU))
 
 
 def init_params(N: int, nu: int, rng: np.random.Generator) -> np.ndarray:
@@ -504,6 +507,15 @@ def _worker_rng(seed: int, rank: int, block: int) -> np.random.Generator:
 def _run_blocks(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, start_step: int,
                 sync: Callable[[int, float], bool], on_block: Callable[[int, float], None]) -> tuple[int, float]:
     """The training loop of one worker from ``start_step``; ``sync(step, cost)`` averages and returns stop."""
+    # One BLAS thread per worker: the chain's products are small and the workers already occupy the cores
+    # (an OpenBLAS thread spinning beside the other worker would take its core).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _worker_loop(p, cfg, rank, state, start_step, sync, on_block)
+
+
+def _worker_loop(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, start_step: int,
+                 sync: Callable[[int, float], bool], on_block: Callable[[int, float], None]) -> tuple[int, float]:
+    """The body of :func:`_run_blocks`: sample blocks, steps, a sync after each block."""
     P = n_params(p.N, p.nu)
     opt = Optimizer(cfg, P, state)
     chain = Chain(p, cfg.batch, np.dtype(cfg.precision))
