@@ -156,6 +156,24 @@ def test_training_decreases_the_heldout_cost(optimizer: str, lr: float, precisio
     assert after < 0.6 * before, (before, after)
 
 
+# Held-out costs of short seeded runs recorded with the previous, row-major Chain (commit 5154cfa), before the
+# chain was re-laid out for speed: the same maths must give the same training run (float64: to rounding).
+@pytest.mark.parametrize("precision,rel", [("float64", 1e-9), ("float32", 1e-6)])
+def test_short_seeded_run_reproduces_the_previous_chain(precision: str, rel: float) -> None:
+    p = PAPER.replace(name="small", N=10, nu=8)
+    cfg = erim.TrainConfig(samples=20_000, batch=20, lr=3e-3, lr_final=3e-4, workers=1, seed=3, precision=precision)
+    result = erim.train(p, cfg)
+    assert erim.heldout_cost(result.theta, p, n=500) == pytest.approx(61.72331386253181, rel=rel)
+
+
+def test_paper_sized_run_with_weighted_and_rh_samples_reproduces_the_previous_chain() -> None:
+    cfg = erim.TrainConfig(samples=4000, batch=50, lr=3e-3, lr_final=1e-3, workers=1, seed=4, near_fraction=0.2,
+                           rh_fraction=0.2, rh_horizon=20)
+    result = erim.train(PAPER, cfg)
+    assert result.running_cost == pytest.approx(746.9996993099089, rel=1e-9)
+    assert erim.heldout_cost(result.theta, PAPER, n=500) == pytest.approx(741.9017412866156, rel=1e-9)
+
+
 def test_two_workers_average_parameters_and_train() -> None:
     p = PAPER.replace(name="small", N=10, nu=8)
     cfg = erim.TrainConfig(samples=20_000, batch=20, lr=3e-3, lr_final=3e-4, workers=2, sync_every=10, seed=3)
