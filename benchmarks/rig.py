@@ -203,7 +203,7 @@ class SimulatedRun:
                 d.driver.bus.send(d.driver.codec.encode("SET_BCAST_POLICY", b, 0, self.broadcast_mask))
         self._drain_sniffer()
         if self.instrument:
-            d.kin.fk_jac = self._timed(d.kin.fk_jac, self.kin_us)
+            d.kin.fk_jac_floats = self._timed(d.kin.fk_jac_floats, self.kin_us)
             d.planner.step = self._timed(d.planner.step, self.plan_us)
             cb = d.driver.bus
             cb.recv = self._timed(cb.recv, self.bus_rx_us, accumulate=True)

@@ -275,9 +275,19 @@ class CLIK:
         Non-finite inputs give a non-finite command (the safety layer turns it into a zero command and a fault);
         the integral only ever absorbs finite errors.
         """
-        xr0, xr1, xr2 = x_ref.tolist()
-        xd0, xd1, xd2 = xd_ref.tolist()
-        x0, x1, x2 = x.tolist()
+        out = self._qdot
+        out[:] = self.step_floats(x_ref.tolist(), xd_ref.tolist(), x.tolist(), J.tolist(), q.tolist(), dt, saturated,
+                                  bounds)
+        return out
+
+    def step_floats(self, x_ref: Sequence[float], xd_ref: Sequence[float], x: Sequence[float],
+                    J: Sequence[Sequence[float]], q: Sequence[float], dt: float, saturated: bool = False,
+                    bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> tuple[float, float, float, float]:
+        """:meth:`step` on Python floats (the daemon's hot path, no numpy): the same arguments as float sequences
+        (``J`` as 3 rows of 4), returns qdot* (rad/s) as a tuple; the ``step`` buffer is not written."""
+        xr0, xr1, xr2 = x_ref
+        xd0, xd1, xd2 = xd_ref
+        x0, x1, x2 = x
         e0 = xr0 - x0
         e1 = xr1 - x1
         e2 = xr2 - x2
@@ -288,9 +298,9 @@ class CLIK:
         v2 = xd2 + kp * e2 + ki * self._z2
         m0, m1, m2, m3 = self._q_mid
         w0, w1, w2, w3 = self._null_w
-        q0, q1, q2, q3 = q.tolist()
+        q0, q1, q2, q3 = q
         qa = [-w0 * (q0 - m0), -w1 * (q1 - m1), -w2 * (q2 - m2), -w3 * (q3 - m3)]
-        Jl = J.tolist()
+        Jl = J
         qd0, qd1, qd2, qd3, k2, smin = _dls_core(Jl, v0, v1, v2, qa, self._k_bar, self._sigma_bar,
                                                  self._exact_null)
         fixed = 0
@@ -336,11 +346,6 @@ class CLIK:
                     if not fixed >> i & 1:
                         qd[i] = sol[i]
             qd0, qd1, qd2, qd3 = qd
-        out = self._qdot
-        out[0] = qd0
-        out[1] = qd1
-        out[2] = qd2
-        out[3] = qd3
         self.last_k2 = k2
         self.last_sigma_min = smin
         self.last_fixed = fixed
@@ -359,4 +364,4 @@ class CLIK:
             z = self._z2 + e2 * dt
             z = z if z > nlim else nlim
             self._z2 = z if z < lim else lim
-        return out
+        return qd0, qd1, qd2, qd3

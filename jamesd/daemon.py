@@ -32,7 +32,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -58,6 +58,7 @@ AXIS_FAULT_BITS = ((0x01, "undervoltage"), (0x02, "overload"), (0x04, "external"
 CAN_BUS_OFF = 0x02
 BOARD_OVER_TEMPERATURE = 0x02
 _DEG = 180.0 / math.pi  # rad → deg at the state message's edge
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 
 class Mode(enum.StrEnum):
@@ -278,7 +279,7 @@ class Daemon:
             raise StartupError(str(exc)) from None
         self._q_hold = np.array(fb.q, dtype=float)
         self._q_ref = self._q_hold.copy()
-        self._dq = np.zeros_like(self._q_ref)
+        self._q_ref_l = self._q_ref.tolist()  # q_ref as floats (the array is written from it every tick)
         self._ref_band = math.radians(self.cfg.loop.reference_band_deg)
         if not np.all(np.isfinite(self._q_hold)):
             raise StartupError(f"non-finite joint angles after enabling the boards: {fb.q}")
@@ -374,7 +375,8 @@ class Daemon:
         max_ticks = (math.ceil(self.opts.duration_s / self.period_s) if self.opts.duration_s is not None
                      else None)
         self._saturated = False
-        self._qd_cmd = np.zeros(4)
+        self._zero_cmd = np.zeros(4)  # the command while not following a target (never written)
+        self._qd_cmd_l: Sequence[float] = _ZERO4  # this tick's safe command (rad/s) as floats, for the state
         np.percentile(np.zeros(3), 50.0)  # warm-up: numpy's first median/percentile call imports code (≈40 ms)
         fault_deadline: float | None = None
         n = 0
@@ -442,8 +444,7 @@ class Daemon:
         fault = self._check_feedback(fb, now, ql, qdl)
         xl = None
         if fault is None:
-            x, J = self.kin.fk_jac(q)
-            xl = x.tolist()
+            xl, Jl = self.kin.fk_jac_floats(q)
             if not (math.isfinite(xl[0]) and math.isfinite(xl[1]) and math.isfinite(xl[2])):
                 fault = "non-finite hand position"
         if fault is not None:
@@ -455,19 +456,20 @@ class Daemon:
         # -- plan
         follow = zt.valid and not self._held
         if follow and not self._following:  # first target, or resume after a hold: start from the hand
-            self.planner.reset(x)
+            self.planner.reset(xl)
             self.clik.reset()
         self._following = follow  # a new target needs nothing more: the RH law re-plans toward it every step
+        planner = self.planner
         if follow:
-            x_ref, xd_ref, _u = self.planner.step(zt.p, x)
+            planner.step(zt.p_floats, xl)
+            x_ref, xd_ref = planner.x_star, planner.xd_star  # the reference as floats (its arrays mirror them)
         else:
-            x_ref, xd_ref = self._x_hold, None
+            x_ref, xd_ref = self._x_hold.tolist(), None
         clock.mark(1)
-        # -- CLIK + safety
-        qd_cmd = self._qd_cmd
+        # -- CLIK + safety, on Python floats (their array front ends step/apply would convert and copy)
         if follow:
-            qdot = self.clik.step(x_ref, xd_ref, x, J, q, dt, self._saturated)
-            res = self.safety.apply(q, qdot, self.safety_dt)
+            qdot = self.clik.step_floats(x_ref, xd_ref, xl, Jl, ql, dt, self._saturated)
+            res = self.safety.apply_floats(ql, qdot, self.safety_dt)
             if res.fault is not None:
                 self._enter_fault(f"safety: {res.fault}")
                 self._fill_state(msg, ql, qdl, xl, x_ref, xd_ref)
@@ -475,39 +477,46 @@ class Daemon:
                 clock.mark(3)
                 return
             self._saturated = res.saturated
-            qd_cmd[:] = res.qdot
+            self._qd_cmd_l = res.qdot_list
         else:
             self._saturated = False
-            qd_cmd[:] = 0.0
+            self._qd_cmd_l = _ZERO4
         clock.mark(2)
         # -- write: the boards get the joint reference q_ref (not the measured q) as the base of their command
         qr = self._q_ref
         if follow:
-            self.driver.command(qd_cmd, qr, now)
-            # q_ref advances by exactly the safe command, stays within a band of the measured q and the limits
-            # (np.clip's max-then-min per joint, on floats: four joints cost less than one numpy call)
-            band = self._ref_band
-            q_lo, q_hi = self._q_min_l, self._q_max_l
-            rl = qr.tolist()
-            for i, c in enumerate(qd_cmd.tolist()):
-                r = rl[i] + c * dt
-                lo = ql[i] - band
-                if r < lo:
-                    r = lo
-                hi = ql[i] + band
-                if r > hi:
-                    r = hi
-                if r < q_lo[i]:
-                    r = q_lo[i]
-                if r > q_hi[i]:
-                    r = q_hi[i]
-                rl[i] = r
-            qr[:] = rl
+            self.driver.command(res.qdot, qr, now)  # the safety layer's result buffer: read at once
+            self._advance_q_ref(res.qdot_list, ql, dt)
         else:
             qr[:] = self._q_hold
-            self.driver.command(qd_cmd, qr, now)
+            self._q_ref_l[:] = self._q_hold.tolist()
+            self.driver.command(self._zero_cmd, qr, now)
         clock.mark(3)
         self._fill_state(msg, ql, qdl, xl, x_ref, xd_ref)
+
+    def _advance_q_ref(self, qdot: Sequence[float], q: Sequence[float], dt: float) -> None:
+        """q_ref += qdot·dt (rad), then clipped to the band q ± loop.reference_band_deg and to the joint limits.
+
+        The same max-then-min per joint as ``np.clip`` twice, on floats (four joints cost less than one numpy
+        call); ``_q_ref_l`` holds q_ref as floats and the array given to the driver is written from it once.
+        """
+        band = self._ref_band
+        q_lo, q_hi = self._q_min_l, self._q_max_l
+        rl = self._q_ref_l
+        for i, c in enumerate(qdot):
+            r = rl[i] + c * dt
+            lo = q[i] - band
+            if r < lo:
+                r = lo
+            hi = q[i] + band
+            if r > hi:
+                r = hi
+            if r < q_lo[i]:
+                r = q_lo[i]
+            if r > q_hi[i]:
+                r = q_hi[i]
+            rl[i] = r
+        self._q_ref[:] = rl
 
     def _check_feedback(self, fb: Any, now: float, q: list[float] | None = None,
                         qdot: list[float] | None = None) -> str | None:
@@ -567,7 +576,7 @@ class Daemon:
         self.faults.append(reason)
         self.mode = Mode.FAULT
         self.exit_status = EXIT_FAULT
-        self._qd_cmd[:] = 0.0
+        self._qd_cmd_l = _ZERO4
         log.error("FAULT: %s — stopping the arm", reason)
         try:
             with self._emulator_running():
@@ -589,33 +598,39 @@ class Daemon:
             log.info("resume: operator command")
 
     def _fill_state(self, msg: dict[str, Any], q: list[float], qd: list[float], x: list[float] | None,
-                    x_ref: np.ndarray | None, xd_ref: np.ndarray | None) -> None:
+                    x_ref: Sequence[float] | None, xd_ref: Sequence[float] | None) -> None:
         """Write this tick into the state message: ``q`` (rad) and ``qd`` (rad/s) the feedback as float lists,
-        ``x`` the hand (m, list) when known, ``x_ref``/``xd_ref`` the reference (m, m/s) when planned."""
+        ``x`` the hand (m, list) when known, ``x_ref``/``xd_ref`` the reference (m, m/s) when planned.
+
+        Per-tick code: scalar unpacking and in-place slice writes (a list comprehension costs ~3x more here).
+        """
         clock = self.clock
         zt = self.zio.target
         msg["t"] = clock.time_s()
         msg["tick"] = clock.tick
-        msg["mode"] = self.mode.value
+        msg["mode"] = self.mode._value_  # the enum's plain attribute: .value is a slow descriptor
         msg["held"] = self._held
         deg = _DEG
-        msg["q"][:] = [v * deg for v in q]
-        msg["qd"][:] = [v * deg for v in qd]
-        msg["qd_cmd"][:] = [v * deg for v in self._qd_cmd.tolist()]
+        a, b, c, d = q
+        msg["q"][:] = a * deg, b * deg, c * deg, d * deg
+        a, b, c, d = qd
+        msg["qd"][:] = a * deg, b * deg, c * deg, d * deg
+        a, b, c, d = self._qd_cmd_l
+        msg["qd_cmd"][:] = a * deg, b * deg, c * deg, d * deg
         if x is not None:
             msg["x"][:] = x
         if x_ref is not None:
-            msg["x_ref"][:] = x_ref.tolist()
-        msg["xd_ref"][:] = (0.0, 0.0, 0.0) if xd_ref is None else xd_ref.tolist()
+            msg["x_ref"][:] = x_ref
+        msg["xd_ref"][:] = (0.0, 0.0, 0.0) if xd_ref is None else xd_ref
         if zt.valid:
-            p = zt.p.tolist()
-            msg["target"] = p
+            p = zt.p_floats
+            msg["target"] = list(p)
             if x is not None:
                 msg["err"] = math.sqrt((p[0] - x[0]) ** 2 + (p[1] - x[1]) ** 2 + (p[2] - x[2]) ** 2)
             msg["target_seq"] = zt.seq
         msg["late_us"] = clock.late_ns * 1e-3
         st = clock.stats
-        msg["phase_us"][:] = st.phase_us[(st.count - 1) % st.capacity].tolist()  # the previous tick's row
+        msg["phase_us"][:] = clock.last_phase_us  # the previous tick's (this one is not finished)
         msg["overruns"] = st.overruns
         msg["skipped"] = st.skipped
         msg["rejected"] = zt.rejected

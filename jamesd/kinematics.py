@@ -10,6 +10,7 @@ sign/offset, it reproduces James's closed-form FK. The per-tick calls then only 
 from __future__ import annotations
 
 import math
+import operator
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +89,7 @@ class ArmKinematics:
         # Pinocchio orders coordinates along the chain (q1 before q0): daemon joint i is Pinocchio index iq[i].
         # Revolute joints have one coordinate and one velocity, so the same index selects the Jacobian column.
         self._iq = np.array(iq, dtype=np.intp)
+        self._daemon_cols = operator.itemgetter(*iq)  # a Pinocchio-ordered row → tuple in the daemon's order
 
         q_min = np.radians(np.array(robot.q_min, dtype=float))
         q_max = np.radians(np.array(robot.q_max, dtype=float))
@@ -147,3 +149,16 @@ class ArmKinematics:
         self._qp[self._iq] = q
         J6 = pin.computeFrameJacobian(self.model, self._data, self._qp, self._fid, pin.LOCAL_WORLD_ALIGNED)
         return self._x_view.copy(), J6.take(self._iq, axis=1)[:3]  # computeFrameJacobian updates oMf[hand]
+
+    def fk_jac_floats(self, q: np.ndarray) -> tuple[list[float], tuple[tuple[float, ...], ...]]:
+        """:meth:`fk_jac` as Python floats, for callers that compute on floats (the daemon's tick).
+
+        Returns the hand position (m) as a list of 3 and the translational Jacobian (m/rad) as 3 rows of 4
+        (daemon column order), new objects from the same single Pinocchio pass. Two numpy calls fewer than
+        ``fk_jac`` plus ``.tolist()`` of both results; each numpy call costs µs when the tick runs cache-cold.
+        """
+        self._qp[self._iq] = q
+        J6 = pin.computeFrameJacobian(self.model, self._data, self._qp, self._fid, pin.LOCAL_WORLD_ALIGNED)
+        rows = J6.tolist()
+        cols = self._daemon_cols  # picks the daemon's column order out of a Pinocchio-ordered row
+        return self._x_view.tolist(), (cols(rows[0]), cols(rows[1]), cols(rows[2]))

@@ -187,7 +187,8 @@ class RateClock:
             clock.end_tick()
 
     Attributes after :meth:`wait`: ``tick`` (the index of this deadline on the grid, counting skipped ones),
-    ``deadline_ns``, ``wake_ns``, ``late_ns`` (wake - deadline).
+    ``deadline_ns``, ``wake_ns``, ``late_ns`` (wake - deadline); after :meth:`end_tick`: ``last_phase_us`` (the
+    completed tick's phase times, µs, a list also stored in ``stats.phase_us``).
     """
 
     def __init__(self, period_s: float, *, stats: LoopStats | None = None, warn_interval_s: float = 1.0,
@@ -206,6 +207,10 @@ class RateClock:
         self.late_ns = 0
         self._mark_ns = 0
         self._row = self.stats.phase_us[0]
+        # this tick's phase times (µs) in a Python list, copied into the stats row by end_tick: a list store in
+        # mark() costs far less than a numpy one, and mark() runs inside the phases it times
+        self._marks = [0.0] * len(self.stats.phases)
+        self.last_phase_us: list[float] = list(self._marks)  # the phases (µs) of the last completed tick
 
     def start(self, t0_ns: int | None = None) -> None:
         """Anchor the grid: the first deadline is one period after ``t0_ns`` (default now)."""
@@ -255,9 +260,13 @@ class RateClock:
     def mark(self, phase: int) -> None:
         """Record the time since the previous mark (or the wake-up) as phase ``phase`` of this tick."""
         now = self._now()
-        self._row[phase] = (now - self._mark_ns) * 1e-3
+        self._marks[phase] = (now - self._mark_ns) * 1e-3
         self._mark_ns = now
 
     def end_tick(self) -> None:
-        """Close the tick's statistics row."""
+        """Close the tick's statistics row (its phase times become ``last_phase_us``)."""
+        marks = self._marks
+        self._row[:] = marks
+        self.last_phase_us = marks
+        self._marks = [0.0] * len(marks)
         self.stats.count += 1

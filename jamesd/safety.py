@@ -44,6 +44,7 @@ class SafetyResult:
 
     Attributes:
         qdot: safe joint velocities [4] (rad/s).
+        qdot_list: the same values as a list of Python floats (for callers that work on floats).
         saturated: the command was changed (uniformly scaled, limit-clamped or zeroed by a fault).
         scale: the uniform speed-scaling factor applied after the limit clamp (1.0 = none; 0.0 on a fault).
         limited: bit mask, bit i set when joint i was clamped by its joint limit (or margin).
@@ -51,6 +52,7 @@ class SafetyResult:
     """
 
     qdot: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    qdot_list: list[float] = field(default_factory=lambda: [0.0] * 4)
     saturated: bool = False
     scale: float = 1.0
     limited: int = 0
@@ -87,6 +89,7 @@ def velocity_bounds(q: Sequence[float], dt: float, q_min: Sequence[float], q_max
 
 def _fault(out: SafetyResult, name: str) -> SafetyResult:
     out.qdot[:] = 0.0
+    out.qdot_list = [0.0, 0.0, 0.0, 0.0]
     out.saturated = True
     out.scale = 0.0
     out.limited = 0
@@ -121,9 +124,9 @@ def _floats(a: Sequence[float]) -> list[float]:
     return a.tolist() if isinstance(a, np.ndarray) else list(a)
 
 
-def _limit(ql: list[float], cl: list[float], dt: float, lol: list[float], hil: list[float], qd_max: float,
-           ramp: float, out: SafetyResult) -> SafetyResult:
-    """limit_command on float lists, with ramp = qd_max/margin precomputed."""
+def _limit(ql: Sequence[float], cl: Sequence[float], dt: float, lol: Sequence[float], hil: Sequence[float],
+           qd_max: float, ramp: float, out: SafetyResult) -> SafetyResult:
+    """limit_command on float sequences (not modified), with ramp = qd_max/margin precomputed."""
     if len(ql) != 4:
         return _fault(out, FAULT_Q)
     if len(cl) != 4:
@@ -169,8 +172,8 @@ def _limit(ql: list[float], cl: list[float], dt: float, lol: list[float], hil: l
     else:
         scale = 1.0
         out.saturated = limited != 0
-    qdot = out.qdot
-    qdot[0], qdot[1], qdot[2], qdot[3] = safe  # four item writes cost less than one slice assignment
+    out.qdot[:] = safe
+    out.qdot_list = safe
     out.scale = scale
     out.limited = limited
     out.fault = None
@@ -216,7 +219,11 @@ class SafetyLayer:
 
     def apply(self, q: np.ndarray, qdot_cmd: np.ndarray, dt: float) -> SafetyResult:
         """The safe command for this tick (the returned result is reused by the next call)."""
-        r = _limit(q.tolist(), qdot_cmd.tolist(), dt, self.q_min, self.q_max, self.qd_max, self._ramp, self.result)
+        return self.apply_floats(q.tolist(), qdot_cmd.tolist(), dt)
+
+    def apply_floats(self, q: Sequence[float], qdot_cmd: Sequence[float], dt: float) -> SafetyResult:
+        """:meth:`apply` with ``q`` (rad) and ``qdot_cmd`` (rad/s) as sequences of Python floats (lists, tuples)."""
+        r = _limit(q, qdot_cmd, dt, self.q_min, self.q_max, self.qd_max, self._ramp, self.result)
         self.n_calls += 1
         if r.fault is not None:
             self.n_faults += 1

@@ -76,15 +76,17 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
 class TargetSubscriber:
     """Newest-sample target subscriber (``PREFIX/target``), polled once per tick.
 
-    After :meth:`poll` returns True, ``p`` (a preallocated [3] array, m) holds the newest valid target,
-    ``stamp``/``seq`` its optional fields and ``received_ns`` the monotonic time it was taken. Invalid payloads
-    are counted in ``rejected`` (and per reason in ``reasons``) and logged at most once per second.
+    After :meth:`poll` returns True, ``p`` (a preallocated [3] array, m) holds the newest valid target (and
+    ``p_floats`` the same as a tuple of Python floats), ``stamp``/``seq`` its optional fields and ``received_ns``
+    the monotonic time it was taken. Invalid payloads are counted in ``rejected`` (and per reason in ``reasons``)
+    and logged at most once per second.
     """
 
     def __init__(self, session: zenoh.Session, key: str, warn_interval_s: float = 1.0) -> None:
         self.key = key
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
         self.p = np.zeros(3)
+        self.p_floats: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.valid = False
         self.stamp: float | None = None
         self.seq: int | None = None
@@ -114,6 +116,7 @@ class TargetSubscriber:
                             self.rejected, f", {sup} warnings suppressed" if sup else "")
             return False
         self.p[0], self.p[1], self.p[2] = tgt.p
+        self.p_floats = tgt.p
         self.stamp, self.seq = tgt.stamp, tgt.seq
         self.received_ns = time.monotonic_ns()
         self.valid = True

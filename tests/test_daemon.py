@@ -34,8 +34,8 @@ def test_internal_error_in_the_tick_stops_the_arm_and_exits_3(cfg: Config, monke
     try:
         d.configure()
         d.activate()
-        real = d.kin.fk_jac
-        monkeypatch.setattr(d.kin, "fk_jac", broken_fk_jac)
+        real = d.kin.fk_jac_floats  # the tick's kinematics call
+        monkeypatch.setattr(d.kin, "fk_jac_floats", broken_fk_jac)
         d._loop()
         assert d.mode == Mode.FAULT
         assert d.exit_status == EXIT_FAULT

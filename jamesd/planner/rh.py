@@ -22,6 +22,7 @@ costs more than the arithmetic); it returns its internal buffers, which mirror t
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -37,6 +38,9 @@ class ReferencePlanner:
         period_s: control-loop period (s); must divide ``net.dt`` (WeightsError otherwise).
         resync_m: re-sync distance between measured hand and reference (m), e.g.
             ``config.PlannerConfig.resync_distance_m``.
+
+    State: ``x_star``, ``xd_star`` (tuples of 3 floats, m and m/s: the reference itself, replaced each step) and
+    ``x_ref``, ``xd_ref``, ``u`` (arrays [3] mirroring x*, ẋ* and the held acceleration after each step).
 
     Counters (ints, for the status line): ``planner_steps`` (μ_0 evaluations), ``resyncs``, ``bad_targets``
     (non-finite targets ignored), ``clipped`` (planner steps whose ξ left the trained box), ``speed_capped``
@@ -58,13 +62,15 @@ class ReferencePlanner:
             raise ValueError(f"ξ order must be [dx, dvx, dy, dvy, dz, dvz] (POS {POS}, VEL {VEL})")
         self._in_scale = [float(v) for v in net.in_scale]  # the trained box ±in_scale of ξ (m, m/s)
         self._vcap = float(np.min(net.in_scale[VEL]))  # trained velocity range (m/s)
-        # The state lives in Python floats (scalar math beats numpy on 3-vectors); x_ref, xd_ref, u mirror it.
-        self._x = (0.0, 0.0, 0.0)  # x* (m)
-        self._xd = (0.0, 0.0, 0.0)  # ẋ* (m/s)
+        # The state lives in Python floats (scalar math beats numpy on 3-vectors): x_star, xd_star (tuples, read
+        # them, never assign); x_ref, xd_ref, u are array views of one buffer that mirrors it after every step.
+        self.x_star = (0.0, 0.0, 0.0)  # x* (m)
+        self.xd_star = (0.0, 0.0, 0.0)  # ẋ* (m/s)
         self._u = (0.0, 0.0, 0.0)  # held acceleration (m/s²)
-        self.x_ref = np.zeros(NU)  # x* (m), written at the end of every step
-        self.xd_ref = np.zeros(NU)  # ẋ* (m/s)
-        self.u = np.zeros(NU)  # held acceleration (m/s²)
+        self._out = np.zeros(3 * NU)  # [x*, ẋ*, u], written with one slice assignment per step
+        self.x_ref = self._out[0:NU]  # x* (m)
+        self.xd_ref = self._out[NU:2 * NU]  # ẋ* (m/s)
+        self.u = self._out[2 * NU:]  # held acceleration (m/s²)
         self._target = (0.0, 0.0, 0.0)  # last valid target (m)
         self._has_target = False
         self._h = self.period_s
@@ -77,7 +83,7 @@ class ReferencePlanner:
         self.clipped = 0
         self.speed_capped = 0
 
-    def reset(self, x_meas: np.ndarray, xd_meas: np.ndarray | None = None) -> None:
+    def reset(self, x_meas: np.ndarray | Sequence[float], xd_meas: np.ndarray | Sequence[float] | None = None) -> None:
         """Start (or restart) the reference at the measured hand position (m) and velocity (m/s, default 0)."""
         self.x_ref[:] = x_meas
         if xd_meas is None:
@@ -85,8 +91,8 @@ class ReferencePlanner:
         else:
             self.xd_ref[:] = xd_meas
         self.u.fill(0.0)
-        self._x = tuple(self.x_ref.tolist())
-        self._xd = tuple(self.xd_ref.tolist())
+        self.x_star = tuple(self.x_ref.tolist())
+        self.xd_star = tuple(self.xd_ref.tolist())
         self._u = (0.0, 0.0, 0.0)
         self._tick = 0
         self.active = True
@@ -95,27 +101,27 @@ class ReferencePlanner:
         """Stop planning; the next :meth:`step` re-activates from the measured hand."""
         self.active = False
 
-    def step(self, target: np.ndarray, x_meas: np.ndarray,
-             xd_meas: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step(self, target: np.ndarray | Sequence[float], x_meas: np.ndarray | Sequence[float],
+             xd_meas: np.ndarray | Sequence[float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One loop tick: returns (x* [3] m, ẋ* [3] m/s, u [3] m/s²) at the end of this tick.
 
         ``target`` (m) is the newest target position, ``x_meas`` (m) the measured hand (and ``xd_meas`` its
-        velocity, used only when re-syncing), float arrays [3]. The returned arrays are internal buffers,
-        overwritten next tick.
+        velocity, used only when re-syncing): float arrays [3] or sequences of 3 Python floats. The returned arrays
+        are internal buffers, overwritten next tick.
         """
         if not self.active:
             self.reset(x_meas, xd_meas)
-        m0, m1, m2 = x_meas.tolist()
-        x0, x1, x2 = self._x
+        m0, m1, m2 = x_meas.tolist() if isinstance(x_meas, np.ndarray) else x_meas
+        x0, x1, x2 = self.x_star
         d0 = m0 - x0
         d1 = m1 - x1
         d2 = m2 - x2
         if d0 * d0 + d1 * d1 + d2 * d2 > self._resync2:
             self.reset(x_meas, xd_meas)
             self.resyncs += 1
-            x0, x1, x2 = self._x
-        v0, v1, v2 = self._xd
-        t = target.tolist()
+            x0, x1, x2 = self.x_star
+        v0, v1, v2 = self.xd_star
+        t = target.tolist() if isinstance(target, np.ndarray) else target
         if math.isfinite(t[0] * t[0] + t[1] * t[1] + t[2] * t[2]):
             self._target = t
             self._has_target = True
@@ -163,19 +169,10 @@ class ReferencePlanner:
         v0 += u0 * h
         v1 += u1 * h
         v2 += u2 * h
-        self._x = (x0, x1, x2)
-        self._xd = (v0, v1, v2)
-        xr, xdr, ur = self.x_ref, self.xd_ref, self.u
-        xr[0] = x0
-        xr[1] = x1
-        xr[2] = x2
-        xdr[0] = v0
-        xdr[1] = v1
-        xdr[2] = v2
-        ur[0] = u0
-        ur[1] = u1
-        ur[2] = u2
+        self.x_star = (x0, x1, x2)
+        self.xd_star = (v0, v1, v2)
+        self._out[:] = x0, x1, x2, v0, v1, v2, u0, u1, u2
         self._tick += 1
         if self._tick >= self.ticks_per_step:
             self._tick = 0
-        return xr, xdr, ur
+        return self.x_ref, self.xd_ref, self.u
