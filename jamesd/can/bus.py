@@ -70,6 +70,7 @@ class CanBus:
         self.echoes = 0
         self.last_error: str = ""
         self._pending: deque[tuple[int, bytes]] | None = deque(maxlen=256) if drop_own_echo else None
+        self._plain_rx = self._writer is None and self._pending is None  # recv: no echo check, no recording
 
     def send(self, msg: can.Message, timeout: float | None = 0.0) -> bool:
         """Send one frame; ``False`` (counted, never raised) when the interface refuses it."""
@@ -101,6 +102,9 @@ class CanBus:
                 return None
             if msg is None:
                 return None
+            if self._plain_rx:
+                self.received += 1
+                return msg
             if self._pending and self._is_echo(msg):
                 self.echoes += 1
                 if deadline is not None:
