@@ -86,6 +86,42 @@ def test_dls_velocity_matches_the_matrix_formula(projector):
         np.testing.assert_allclose(qd, J_dls @ v + P @ qa, atol=1e-9 * (1 + np.abs(qd).max()))
 
 
+@pytest.mark.parametrize("cfg", [DEFAULT, LIGHT_DAMPING, dataclasses.replace(DEFAULT, null_projector="damped")],
+                         ids=["paper-damping", "light-damping", "damped-projector"])
+def test_step_is_eqs_6_7_10_tick_after_tick_and_step_floats_is_the_same(cfg):
+    """CLIK.step against the documented equations in matrix form (numpy SVD, inverse, pseudo-inverse) over a run of
+    random ticks with the PI integral and its anti-windup; step_floats returns the same numbers as floats."""
+    rng = np.random.default_rng(3)
+    clik, twin = CLIK(cfg, Q_MIN, Q_MAX), CLIK(cfg, Q_MIN, Q_MAX)
+    kp, ki, dt = cfg.ke * cfg.tau_e, cfg.ke, 0.01
+    z = np.zeros(3)  # ∫e dt of eq. (10)
+    checked = 0
+    for k in range(600):
+        q = rng.uniform(Q_MIN, Q_MAX)
+        x, J = KIN.fk_jac(q)
+        e = rng.normal(0.0, 0.004 if k % 3 else 0.05, 3)
+        x_ref, xd_ref = x + e, rng.normal(0.0, 0.05, 3)
+        saturated = k % 5 == 0
+        v = xd_ref + kp * e + ki * z
+        s = _svd_sigma_min(J)
+        k2 = adaptive_damping(s, cfg.k_bar, cfg.sigma_bar)
+        J_dls = J.T @ np.linalg.inv(J @ J.T + k2 * np.eye(3))
+        P = np.eye(4) - (np.linalg.pinv(J) if cfg.null_projector == "exact" else J_dls) @ J
+        want = J_dls @ v + P @ limit_avoidance_velocity(q, Q_MIN, Q_MAX, cfg.null_gain)
+        got = clik.step(x_ref, xd_ref, x, J, q, dt, saturated).copy()
+        floats = twin.step_floats(x_ref.tolist(), xd_ref.tolist(), x.tolist(), J.tolist(), q.tolist(), dt, saturated)
+        assert floats == tuple(got.tolist()) and not twin._qdot.any()  # same numbers; step's buffer untouched
+        if s > 1e-3:  # away from singularities the matrix formulas are accurate enough to compare at 1e-12
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * (1.0 + np.abs(want).max()))
+            assert clik.last_k2 == pytest.approx(k2, abs=1e-12)
+            checked += 1
+        if not saturated and np.linalg.norm(e) < cfg.integral_zone_m:
+            z = np.clip(z + e * dt, -cfg.integral_limit_m, cfg.integral_limit_m)
+        np.testing.assert_allclose(clik.integral, z, rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(twin.integral, clik.integral)
+    assert checked > 500 and np.abs(z).max() > 0.0
+
+
 def test_exact_null_space_motion_does_not_move_the_hand_and_damped_leaks():
     rng = np.random.default_rng(2)
     leaks = []

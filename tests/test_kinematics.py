@@ -70,6 +70,19 @@ def test_fk_jac_is_one_pass_of_both_and_returns_fresh_arrays(kin: ArmKinematics)
     np.testing.assert_array_equal(xa2, xa)
 
 
+def test_fk_jac_floats_is_fk_jac_as_python_floats(kin: ArmKinematics) -> None:
+    qs = _random_q(20, seed=13, widen_rad=0.2)
+    first = kin.fk_jac_floats(qs[0])
+    for q in qs:
+        x, J = kin.fk_jac(q)
+        xl, Jl = kin.fk_jac_floats(q)
+        assert all(type(v) is float for v in xl) and all(type(v) is float for row in Jl for v in row)
+        assert xl == x.tolist() and [list(r) for r in Jl] == J.tolist()  # exactly, columns in the daemon's order
+    assert first == kin.fk_jac_floats(qs[0])  # new objects: a later call did not change the first result
+    xl, Jl = kin.fk_jac_floats(np.array([0.1, math.nan, 0.2, 0.3]))
+    assert any(math.isnan(v) for v in xl) and any(math.isnan(v) for row in Jl for v in row)
+
+
 def test_nan_input_gives_nan_output_not_an_exception(kin: ArmKinematics) -> None:
     x, J = kin.fk_jac(np.array([0.1, math.nan, 0.2, 0.3]))
     assert np.isnan(x).any() and np.isnan(J).any()

@@ -143,3 +143,21 @@ def test_setup_realtime_reports_each_step() -> None:
     assert frozen == "True" and freeze_count == "True"
     assert fifo == is_fifo  # reported truthfully, whether permitted or not
     assert (fifo == "True") == (nwarn == "0")
+
+
+def test_last_phase_us_is_the_completed_tick_and_unmarked_phases_are_zero() -> None:
+    ft = FakeTime()
+    c = RateClock(0.005, sleeper=FakeSleeper(ft), clock_ns=ft)
+    c.start()
+    assert c.last_phase_us == [0.0] * 5
+    c.wait()
+    ft.now += 7_000
+    c.mark(0)
+    ft.now += 3_000
+    c.mark(4)
+    assert c.last_phase_us == [0.0] * 5  # the tick is not finished yet
+    c.end_tick()
+    assert c.last_phase_us == [7.0, 0.0, 0.0, 0.0, 3.0] == list(c.stats.phase_us[0])
+    c.wait()
+    c.end_tick()
+    assert c.last_phase_us == [0.0] * 5 and list(c.stats.phase_us[1]) == [0.0] * 5

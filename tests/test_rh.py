@@ -3,6 +3,8 @@ out-of-workspace targets, and the shipped reach planner's closed loop."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -139,3 +141,84 @@ def test_rejects_incompatible_period_and_bad_resync() -> None:
         ReferencePlanner(_net(), 0.015, 0.05)
     with pytest.raises(ValueError, match="resync_m"):
         ReferencePlanner(_net(), 0.01, 0.0)
+
+
+class _ArrayPlanner:
+    """The planner's previous numpy formulation (frozen here as the reference the float hot path must equal)."""
+
+    def __init__(self, net: network.Network, period_s: float, resync_m: float) -> None:
+        self.n = round(net.dt / period_s)
+        self.h = period_s
+        self.resync2 = resync_m**2
+        self.hi = np.asarray(net.in_scale, dtype=float)
+        self.vcap = float(np.min(net.in_scale[VEL]))
+        self.net = net
+        self.x_ref, self.xd_ref, self.u = np.zeros(3), np.zeros(3), np.zeros(3)
+        self.target, self.has_target, self.tick, self.active = np.zeros(3), False, 0, False
+        self.clipped = self.speed_capped = self.resyncs = self.bad_targets = 0
+
+    def reset(self, x: np.ndarray) -> None:
+        self.x_ref[:] = x
+        self.xd_ref.fill(0.0)
+        self.u.fill(0.0)
+        self.tick, self.active = 0, True
+
+    def step(self, target: np.ndarray, x_meas: np.ndarray) -> None:
+        if not self.active:
+            self.reset(x_meas)
+        d = x_meas - self.x_ref
+        if float(np.dot(d, d)) > self.resync2:
+            self.reset(x_meas)
+            self.resyncs += 1
+        if math.isfinite(float(np.dot(target, target))):
+            self.target[:] = target
+            self.has_target = True
+        else:
+            self.bad_targets += 1
+        if self.tick == 0:
+            xi = np.zeros(6)
+            xi[POS] = self.target - self.x_ref if self.has_target else 0.0
+            xi[VEL] = -self.xd_ref
+            if (np.abs(xi / self.hi)).max() > 1.0:
+                xi = np.clip(xi, -self.hi, self.hi)
+                self.clipped += 1
+            self.u[:] = self.net.mu(0, xi[None, :])[0]
+            for j in range(3):
+                xd, u = self.xd_ref[j], self.u[j]
+                if (xd >= self.vcap and u > 0.0) or (xd <= -self.vcap and u < 0.0):
+                    self.u[j] = 0.0
+                    self.speed_capped += 1
+        self.x_ref += self.xd_ref * self.h
+        self.x_ref += self.u * (0.5 * self.h**2)
+        self.xd_ref += self.u * self.h
+        self.tick = (self.tick + 1) % self.n
+
+
+def test_float_hot_path_equals_the_array_formulation_with_clipping_capping_resyncs_and_bad_targets() -> None:
+    """Random targets (some far outside the workspace, some non-finite) and a lagging, sometimes blocked arm: the
+    float planner gives the reference of the numpy formulation (to 1e-12) with the same counters, from arrays or
+    from float sequences alike."""
+    net = _reach_net()
+    rng = np.random.default_rng(7)
+    for as_floats in (False, True):
+        new, ref = ReferencePlanner(net, 0.01, 0.05), _ArrayPlanner(net, 0.01, 0.05)
+        x = np.zeros(3)
+        target = np.zeros(3)
+        for k in range(1500):
+            if k % 150 == 0:
+                target = rng.normal(0.0, 0.3 if k % 300 else 3.0, 3)
+            sent = np.array([np.nan, 0.0, 0.0]) if k % 97 == 5 else target
+            if k % 400 < 300:  # the arm lags the reference; then it is blocked
+                x = x + 0.5 * (ref.x_ref - x)
+            if as_floats:
+                x_ref, xd_ref, u = new.step(tuple(sent.tolist()), x.tolist())
+            else:
+                x_ref, xd_ref, u = new.step(sent, x)
+            ref.step(sent, x)
+            np.testing.assert_allclose(x_ref, ref.x_ref, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(xd_ref, ref.xd_ref, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(u, ref.u, rtol=0, atol=1e-12)
+            assert new.x_star == tuple(x_ref.tolist()) and new.xd_star == tuple(xd_ref.tolist())
+        assert (new.clipped, new.speed_capped, new.resyncs, new.bad_targets) == (
+            ref.clipped, ref.speed_capped, ref.resyncs, ref.bad_targets)
+        assert new.clipped > 0 and new.speed_capped > 0 and new.resyncs > 0 and new.bad_targets > 0

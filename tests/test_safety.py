@@ -212,3 +212,63 @@ def test_bad_limits_are_refused_at_construction():
         SafetyLayer(SafetyConfig(), Q_MIN[:3], Q_MAX[:3])
     with pytest.raises(ValueError, match="4 finite"):
         SafetyLayer(SafetyConfig(), np.full(4, math.nan), Q_MAX)
+
+
+def _documented_rules(q: np.ndarray, cmd: np.ndarray, dt: float, margin: float) -> tuple[np.ndarray, float, int]:
+    """The module docstring's rules in numpy (the reference for limit_command): per-joint clamp to the interval a
+    limit allows — min(qd_max·d/margin, d/dt·(1 − 1e-12)) toward it at distance d > 0, none at or beyond it — then
+    one uniform scale to qd_max. Returns (qdot, scale, limited mask)."""
+    ramp = QD_MAX / margin if margin > 0.0 else math.inf
+    step = (1.0 - 1e-12) / dt
+    d_up, d_down = Q_MAX - q, q - Q_MIN
+    with np.errstate(invalid="ignore"):  # inf·0 at zero margin: the d/dt bound decides
+        allow_up = np.where(d_up > 0.0, np.fmin(ramp * d_up, step * d_up), 0.0)
+        allow_down = np.where(d_down > 0.0, np.fmin(ramp * d_down, step * d_down), 0.0)
+    clamped = np.where(cmd > allow_up, allow_up, np.where(-cmd > allow_down, -allow_down, cmd))
+    limited = int(sum(1 << i for i in range(4) if clamped[i] != cmd[i]))
+    peak = np.abs(clamped).max()
+    scale = QD_MAX / peak if peak > QD_MAX else 1.0
+    return (clamped * scale if scale != 1.0 else clamped), scale, limited
+
+
+@pytest.mark.parametrize("margin", [MARGIN, 0.0])
+def test_limit_command_is_the_documented_rules_on_random_inputs(layer, margin):
+    """Random joint angles inside, at and beyond the limits and commands up to 10x the saturation: the clamp and the
+    uniform scaling equal the documented rules, and apply / apply_floats / limit_command agree exactly."""
+    rng = np.random.default_rng(11)
+    twin = SafetyLayer(SafetyConfig(), Q_MIN, Q_MAX)
+    for k in range(3000):
+        q = rng.uniform(Q_MIN - 0.05, Q_MAX + 0.05)
+        if k % 4 == 0:  # exactly at a limit, or a hair inside/outside
+            i = int(rng.integers(4))
+            q[i] = (Q_MIN[i], Q_MAX[i])[k % 8 // 4] + rng.choice([0.0, 1e-12, -1e-12, 1e-3])
+        cmd = rng.normal(0.0, rng.choice([0.05, 0.5, 4.0]), 4)
+        if k % 9 == 0:
+            cmd[int(rng.integers(4))] = 0.0
+        dt = float(rng.choice([DT, 0.05]))
+        want, scale, limited = _documented_rules(q, cmd, dt, margin)
+        res = limit_command(q, cmd, dt, Q_MIN, Q_MAX, QD_MAX, margin)
+        np.testing.assert_allclose(res.qdot, want, rtol=1e-15, atol=0.0)
+        assert res.scale == pytest.approx(scale, rel=1e-15) and res.limited == limited and res.fault is None
+        assert res.saturated == (scale != 1.0 or limited != 0)
+        assert res.qdot_list == res.qdot.tolist()
+        if margin == MARGIN:
+            a = layer.apply(q, cmd, dt)
+            b = twin.apply_floats(q.tolist(), tuple(cmd.tolist()), dt)
+            np.testing.assert_array_equal(a.qdot, res.qdot)
+            np.testing.assert_array_equal(b.qdot, res.qdot)
+            assert b.qdot_list == a.qdot_list and (b.saturated, b.scale, b.limited) == (a.saturated, a.scale, a.limited)
+    if margin == MARGIN:
+        assert (layer.n_calls, layer.n_saturated, layer.n_limited) == (twin.n_calls, twin.n_saturated, twin.n_limited)
+        assert layer.n_limited > 0 and layer.n_saturated > layer.n_limited
+
+
+def test_huge_finite_values_are_not_taken_for_non_finite_ones(layer):
+    """The finiteness screen sums the four values; a sum that overflows from finite terms is no fault."""
+    q = np.array([1e308, 1e308, -1e308, 0.5])  # far outside the limits, but finite: every joint may only go inward
+    res = layer.apply(q, np.array([0.1, 0.1, 0.1, 0.1]), DT)
+    assert res.fault is None and res.qdot[0] == 0.0 and res.qdot[1] == 0.0 and res.qdot[2] > 0.0
+    res = layer.apply(Q_MID, np.array([1e308, 1e308, 0.0, 0.0]), DT)
+    assert res.fault is None and np.max(np.abs(res.qdot)) <= QD_MAX
+    res = layer.apply_floats([1e308, 1e308, 0.0, math.nan], [0.0] * 4, DT)
+    assert res.fault == FAULT_Q and res.qdot_list == [0.0] * 4 and not res.qdot.any()
