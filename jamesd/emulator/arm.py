@@ -263,6 +263,8 @@ class ArmPhysics:
         self._qpos = self.data.qpos
         self._qvel = self.data.qvel
         self.qpos_view = memoryview(self.data.qpos)  # MuJoCo's qpos (rad), read per element without numpy
+        self._ctrl_view = memoryview(self.data.ctrl)  # ctrl written per element: a fraction of numpy's item cost
+        self._joint_range = range(nj)
         self.reset(start)
         if self.options.elastic:
             self._tune_tendons()
@@ -279,6 +281,9 @@ class ArmPhysics:
     def _configure(self, spec: mujoco.MjSpec) -> None:
         opt = self.options
         spec.option.timestep = opt.timestep_s
+        # massless frames without a joint (base_link, hand) fused into their parents: fewer bodies per step, the
+        # same dynamics (the emulator reads joints only, never a frame)
+        spec.compiler.fusestatic = True
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
         tc = max(opt.constraint_timeconst_s, 2.0 * opt.timestep_s)
         by_name = {j.name: j for j in spec.joints}
@@ -417,7 +422,7 @@ class ArmPhysics:
             pwm = 0
         if pwm != self._pwm[i]:
             self._pwm[i] = pwm
-            self._ctrl[i] = pwm / PWM_MODULUS
+            self._ctrl_view[i] = pwm / PWM_MODULUS
 
     def set_drives(self, pwm: Sequence[int], bridge: Sequence[bool]) -> None:
         """Every joint's PWM (counts) and H-bridge state for the next step, in joint order (as :meth:`set_drive`).
@@ -426,8 +431,8 @@ class ArmPhysics:
         """
         last_pwm = self._pwm
         last_bridge = self._bridge
-        ctrl = self._ctrl
-        for i in range(len(last_pwm)):
+        ctrl = self._ctrl_view
+        for i in self._joint_range:
             on = bridge[i]
             if on != last_bridge[i]:
                 self.set_drive(i, pwm[i], on)

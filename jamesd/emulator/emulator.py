@@ -85,9 +85,11 @@ class TxMessage(can.Message):
     __slots__ = ()
 
     def __deepcopy__(self, memo: dict[int, Any] | None) -> can.Message:
+        channel = self.channel
         return can.Message(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
                            is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,
-                           is_error_frame=self.is_error_frame, channel=copy.deepcopy(self.channel, memo),
+                           is_error_frame=self.is_error_frame,
+                           channel=channel if channel is None else copy.deepcopy(channel, memo),
                            dlc=self.dlc, data=bytearray(self.data), is_fd=self.is_fd, is_rx=self.is_rx,
                            bitrate_switch=self.bitrate_switch, error_state_indicator=self.error_state_indicator)
 

@@ -528,8 +528,10 @@ class BoardFirmware:
                 if curtf == 0:
                     a.curtf = stepf
                     desired = a.prev_a = a.x0
-                elif curtf < 1.0 - stepf:
-                    desired = a.prev_a = int(a._p5f(curtf)) + a.x0
+                elif curtf < 1.0 - stepf:  # _p5f(curtf) inlined, the same float operations in the same order
+                    t3 = curtf * curtf * curtf
+                    desired = a.prev_a = int(a.dx0 * curtf + t3 * a.k3 - t3 * curtf * a.k4
+                                             + t3 * curtf * curtf * a.k5) + a.x0
                     a.curtf = curtf + stepf
                 else:
                     a.ended = ended = True
