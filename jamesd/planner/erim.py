@@ -570,16 +570,41 @@ def rh_states(theta: np.ndarray, p: Preset, rng: np.random.Generator, n: int, ho
     Each starts uniform and runs an independent random number of steps in 1..horizon (ξ in m, m/s).
     """
     K, k, C, b = unpack(theta, p.N, p.nu)
-    Ks = K[0] / p.in_scale
+    nu = p.nu
     A, Bm = step_matrices(p.dt)
     xi = sample_states(rng, n, p)
     stop = rng.integers(1, horizon + 1, size=n)
+    # Speed (this runs once per sync block): the longest runs first, so the loops still running at step t are the
+    # prefix Z[:m] and finished ones are not stepped further; μ_0 in the Chain's form, tanh(a) = 2σ(2a) − 1 with
+    # σ(y) = 1/(1 + e^{−y}) and the biases and factors folded into augmented matrices (float64 tanh costs ~3× exp).
+    order = np.argsort(-stop, kind="stable")
+    n_running = np.searchsorted(-stop[order], -np.arange(1, int(stop.max()) + 2), side="right")  # stop >= t
+    Z = np.zeros((n, NX + 1 + NU))  # [ξ | 1 | s2], s2 = σ(2 a2) of the output layer
+    Z[:, :NX] = xi[order]
+    Z[:, NX] = 1.0
+    S1 = np.ones((n, nu + 1))  # [s1 | 1], s1 = σ(2 a1) of the hidden layer
+    W1 = np.vstack([-2.0 * (K[0] / p.in_scale).T, -2.0 * k[0]])  # [7, ν]: −2 a1 = [ξ | 1] W1
+    W2 = np.vstack([-4.0 * C[0].T, -2.0 * (b[0] - C[0].sum(axis=1))])  # [ν+1, 3]: −2 a2 = [s1 | 1] W2
+    UBT = p.U * Bm.T
+    M = np.vstack([A.T, -UBT.sum(axis=0, keepdims=True), 2.0 * UBT])  # ξ' = [ξ | 1 | s2] M
+    nxt = np.empty((n, NX))
     out = np.empty_like(xi)
-    for t in range(1, int(stop.max()) + 1):
-        u = p.U * np.tanh(np.tanh(xi @ Ks.T + k[0]) @ C[0].T + b[0])
-        xi = xi @ A.T + u @ Bm.T
-        hit = stop == t
-        out[hit] = xi[hit]
+    with np.errstate(over="ignore"):  # exp(−y) = inf gives σ(y) = 0 exactly
+        for t in range(1, int(stop.max()) + 1):
+            m, m_next = n_running[t - 1], n_running[t]
+            s1 = S1[:m, :nu]
+            np.matmul(Z[:m, :NX + 1], W1, out=s1)
+            np.exp(s1, out=s1)
+            s1 += 1.0
+            np.reciprocal(s1, out=s1)
+            s2 = Z[:m, NX + 1:]
+            np.matmul(S1[:m], W2, out=s2)
+            np.exp(s2, out=s2)
+            s2 += 1.0
+            np.reciprocal(s2, out=s2)
+            np.matmul(Z[:m], M, out=nxt[:m])
+            Z[:m, :NX] = nxt[:m]
+            out[order[m_next:m]] = nxt[m_next:m]  # the loops that stop after step t
     return out
 
 
