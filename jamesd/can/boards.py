@@ -33,7 +33,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import can
@@ -107,7 +107,7 @@ _FAST_FIELDS = {
 }
 
 
-def _floats(x: np.ndarray) -> list[float]:
+def _floats(x: np.ndarray | Sequence[float]) -> list[float]:
     """``x`` as a list of Python numbers: one ``tolist`` call, then scalar math on 4 joints beats numpy calls."""
     return x.tolist() if type(x) is np.ndarray else [float(v) for v in x]
 
