@@ -5,6 +5,7 @@ Observations are made on the bus (frames the boards send), as a PC would see the
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import struct
@@ -125,6 +126,109 @@ def test_elastic_tendons_let_the_link_lag_the_motor() -> None:
             p.close()
     assert results[False] < 0.05  # rigid: the encoder reads the link
     assert results[True] > 10 * results[False] and results[True] > 0.2  # tendon: the link lags the motor
+
+
+@pytest.mark.parametrize("elastic", [False, True])
+def test_skipped_physics_features_change_nothing(monkeypatch: pytest.MonkeyPatch, elastic: bool) -> None:
+    """The emulator's speed-ups of the physics (fusestatic, island discovery and collision detection off) against
+    MuJoCo's defaults: the same link angles and encoder readings under the same changing drives, hard stops
+    included (a push into q3's upper stop)."""
+    import mujoco
+
+    from jamesd.emulator.arm import ArmOptions
+
+    fast = ArmPhysics(ROBOT, options=ArmOptions(elastic=elastic))
+    configure = ArmPhysics._configure
+
+    def plain(self: ArmPhysics, spec: mujoco.MjSpec) -> None:
+        configure(self, spec)
+        spec.compiler.fusestatic = False
+
+    monkeypatch.setattr(ArmPhysics, "_configure", plain)
+    ref = ArmPhysics(ROBOT, options=ArmOptions(elastic=elastic))
+    ref.model.opt.disableflags = 0  # MuJoCo's defaults: islands and contacts on
+    assert ref.model.nbody == fast.model.nbody + 2 and fast.model.opt.disableflags != 0
+    rng = np.random.default_rng(5)
+    nj = len(ROBOT.joints)
+    worst = 0.0
+    pwm = [0] * nj
+    for k in range(1500):
+        if k % 50 == 0:
+            pwm = [int(x) for x in rng.integers(-1333, 1334, nj)]
+        if k >= 300:
+            pwm[3] = 1333 if ROBOT.joints[3].sign > 0 else -1333  # towards q3's upper hard stop
+        bridge = [k % 400 < 380] * nj
+        for arm in (fast, ref):
+            arm.set_drives(pwm, bridge)
+            arm.step()
+        assert fast.encoder_ticks() == ref.encoder_ticks()
+        worst = max(worst, float(np.abs(fast.q_rad() - ref.q_rad()).max()))
+    assert worst < 1e-9
+    stop = math.degrees(fast.model.jnt_range[fast._jid[3]][1])
+    assert math.degrees(fast.q_rad()[3]) == pytest.approx(stop, abs=3.0)  # it reached the stop
+
+
+def test_tx_frames_copy_like_python_can_messages() -> None:
+    """TxMessage's cheap deep copy is python-can's: every field, an independent data buffer, a plain Message."""
+    import copy
+
+    from jamesd.emulator.emulator import TxMessage
+
+    for channel in (None, "james", ["a", "list"]):
+        sent = TxMessage(arbitration_id=0x1B1, data=b"\x01\x02\x03", is_extended_id=False, channel=channel,
+                         timestamp=12.5)
+        ours, theirs = copy.deepcopy(sent), can.Message.__deepcopy__(sent, {})
+        assert type(ours) is can.Message
+        for name in can.Message.__slots__:
+            if name != "__weakref__":
+                assert getattr(ours, name) == getattr(theirs, name), name
+        assert ours.data is not sent.data
+        ours.data[0] = 9
+        assert sent.data[0] == 1
+        if channel is not None and not isinstance(channel, str):
+            assert ours.channel is not channel
+    a, b = can.Bus(interface="virtual", channel="tx-copy"), can.Bus(interface="virtual", channel="tx-copy")
+    try:
+        a.send(TxMessage(arbitration_id=0x1B1, data=bytes(8), is_extended_id=False))
+        got = b.recv(1.0)
+        assert type(got) is can.Message and got.arbitration_id == 0x1B1 and got.data == bytes(8) and got.is_rx
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_board_channel_without_a_joint_reads_zero_and_drives_nothing() -> None:
+    """A configuration whose last board has one joint: its free channel's encoder reads 0 ticks and its PWM
+    reaches no motor; the joint beside it works (and can be frozen by a stuck-encoder fault)."""
+    robot = dataclasses.replace(ROBOT, joints=ROBOT.joints[:3], start_q_deg=ROBOT.start_q_deg[:3])
+    bus_pc, bus_emu = can.Bus(interface="virtual", channel="one-joint"), can.Bus(interface="virtual",
+                                                                                   channel="one-joint")
+    try:
+        emu = Emulator(robot, bus_emu, faults="stuck=q2@0.3")
+        assert emu.arm.model.nu == 3
+        g = TABLES["g1"]
+        start = emu.board(12).axes[0].position
+        for axis in (0, 1):
+            for name, payload in (("SET_MIN_POSITION", struct.pack("<i", -200_000)),
+                                  ("SET_MAX_POSITION", struct.pack("<i", 200_000)),
+                                  ("SET_TLIM", struct.pack("<h", 1333)), ("ENABLE_PWM_PAD", b""),
+                                  ("CONTROLLER_RUN", b""), ("POSITION_MOVE", struct.pack("<ih", start - 3000, 30000))):
+                bus_pc.send(can.Message(arbitration_id=12, data=bytes([g.command(name).code | (0x80 * axis)])
+                                        + payload, is_extended_id=False))
+        emu.advance(0.2)
+        free = emu.board(12).axes[1]
+        assert free.position == 0 and free.pid != 0  # it servos, on a motor that does not exist
+        assert abs(emu.board(12).axes[0].position - (start - 3000)) < 600  # q2 followed its move
+        emu.advance(0.1)
+        frozen = emu.board(12).axes[0].position
+        bus_pc.send(can.Message(arbitration_id=12, data=bytes([g.command("POSITION_MOVE").code])
+                                + struct.pack("<ih", start, 30000), is_extended_id=False))
+        emu.advance(0.3)
+        assert emu.arm.encoder_ticks()[2] > frozen + 1000  # q2 moved back ...
+        assert emu.board(12).axes[0].position == frozen and free.position == 0  # ... its encoder did not
+    finally:
+        bus_pc.shutdown()
+        bus_emu.shutdown()
 
 
 def test_real_time_run_keeps_pace_and_view_needs_a_display(monkeypatch: pytest.MonkeyPatch,

@@ -569,3 +569,153 @@ def test_encoder_counter_wraps_like_an_int32() -> None:
     got = [struct.unpack("<ii", d)[0] for _, d in frames]
     assert got == [0x7FFF_FFF0 + 500 - 2 ** 32, 0x7FFF_FFF0 + 1000 - 2 ** 32]  # wrapped, not an overflow
     assert fw.axes[0].speed == 100  # the 1 ms difference is unaffected by the wrap
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The board cycle's fast path against the plain composition of the firmware's steps
+
+
+def _reference_step_trajectory(a) -> int:
+    """trajectory.c step as written in the firmware: minimum-jerk p5f from (x0, xf, dx0), not precomputed."""
+    if a.ended:
+        a.prev_a = a.xf
+        return a.xf
+    if a.curtf == 0:
+        a.curtf = a.stepf
+        a.prev_a = a.x0
+        return a.x0
+    if a.curtf < 1.0 - a.stepf:
+        t, d, v = a.curtf, a.xf - a.x0, a.dx0
+        t3 = t * t * t
+        p = int(v * t + t3 * (10 * d - 6 * v) - t3 * t * (15 * d - 8 * v) + t3 * t * t * (6 * d - 3 * v)) + a.x0
+        a.curtf += a.stepf
+        a.prev_a = p
+        return p
+    a.ended = True
+    return a.xf
+
+
+def _reference_axis_cycle(board, a, ticks: int, i: int) -> None:
+    """One axis of the 1 kHz cycle composed of the firmware's steps (the slow, obviously-right form)."""
+    from jamesd.emulator import firmware as fw
+
+    pos = ticks + a.enc_offset
+    pos = ((pos + 0x8000_0000) & 0xFFFF_FFFF) - 0x8000_0000  # Int32 counter
+    speed = fw._wrap16(pos - a.position)
+    accel = fw._wrap16(speed - a.speed)
+    a.position, a.speed, a.accel = pos, speed, accel
+    if a.mode == fw.MODE_POSITION:
+        previous = a.desired
+        a.desired = _reference_step_trajectory(a)
+        a.clamp_desired(previous)
+        a.in_position = a.ended and abs(pos - a.set_point) < fw.INPOSITION_THRESHOLD
+    elif a.mode in (fw.MODE_VELOCITY, fw.MODE_MIXED, fw.MODE_DIRECT):
+        a.in_position = False
+        if board.g2 and a.mode != fw.MODE_DIRECT:
+            a.vel_timer += 1
+            if a.vel_timer >= a.vel_timeout:
+                a.set_vel = 0
+        a.compute_desired()
+    else:
+        a.in_position = False
+        if a.mode == fw.MODE_HANDLE_HARD_STOPS:
+            a.pad = False
+            a.mode = fw.MODE_IDLE
+        board._saturate(a, 0)
+        board.bridge[i] = a.pad
+        board.pwm[i] = 0
+        return
+    error_old = a.error
+    e = fw._sat16(a.desired - pos)
+    a.error = e
+    p = fw._shr(e * a.kp, a.kr)
+    d = fw._shr((e - error_old) * a.kd, a.kr)
+    if a.ki:
+        a.integral += fw._sat16(fw._shr(e * a.ki, a.kr))
+    a.pd = p + d + a.ko
+    board._saturate(a, a.pd + a.integral)
+    board.bridge[i] = a.pad
+    board.pwm[i] = a.pid if a.pad else 0
+
+
+def _random_command(rng, gen: str) -> tuple[str, bytes]:
+    names = ["POSITION_MOVE"] * 6 + ["VELOCITY_MOVE"] * 2 + [
+        "SET_TLIM", "SET_I_GAIN", "SET_P_GAIN", "SET_D_GAIN", "SET_SCALE", "SET_OFFSET", "SET_ILIM_GAIN",
+        "SET_MIN_POSITION", "SET_MAX_POSITION", "SET_ENCODER_POSITION", "SET_COMMAND_POSITION"]
+    names += ["CONTROLLER_RUN", "CONTROLLER_IDLE", "ENABLE_PWM_PAD", "DISABLE_PWM_PAD"] if gen == "g1" else \
+        ["SET_CONTROL_MODE"] * 3 + ["STOP_TRAJECTORY"]
+    name = rng.choice(names)
+    h = struct.Struct("<h").pack
+    if name == "POSITION_MOVE":
+        speed = rng.choice((rng.randint(-5, 0), rng.randint(1, 6000)))
+        return name, struct.pack("<ih", rng.randint(-7000, 7000), speed)
+    if name == "VELOCITY_MOVE":
+        return name, struct.pack("<hh", rng.randint(-3000, 3000), rng.randint(0, 60))
+    if name == "SET_TLIM":
+        return name, h(rng.choice((0, rng.randint(1, 1333), 1333)))
+    if name in ("SET_I_GAIN", "SET_SCALE"):
+        return name, h(rng.randint(0, 6))
+    if name in ("SET_P_GAIN", "SET_D_GAIN"):
+        return name, h(rng.randint(-20, 200))
+    if name == "SET_OFFSET":
+        return name, h(rng.randint(-300, 300))
+    if name == "SET_ILIM_GAIN":
+        return name, h(rng.randint(0, 2000))
+    if name in ("SET_MIN_POSITION", "SET_MAX_POSITION"):
+        return name, struct.pack("<i", rng.randint(-6000, 6000) * (1 if name.endswith("MAX_POSITION") else -1))
+    if name in ("SET_ENCODER_POSITION", "SET_COMMAND_POSITION"):
+        return name, struct.pack("<i", rng.choice((rng.randint(-9000, 9000), 0x7FFF_FF00, -0x7FFF_FF00)))
+    if name == "SET_CONTROL_MODE":
+        return name, bytes([rng.choice((0x00, 0x01, 0x01, 0x02, 0x07))])
+    return name, b""
+
+
+@pytest.mark.parametrize("gen", ["g1", "g2"])
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_fast_board_cycle_equals_the_firmware_steps_composed(gen: str, seed: int) -> None:
+    """tick_1ms's inlined axis cycle (trajectory step, clamp, PID, ENFORCE_LIMITS) against the same cycle composed
+    of the firmware's plain steps, under random commands, gains, limits, encoder jumps and counter wraps: every
+    output and every axis variable equal after every millisecond."""
+    import random
+    import types
+
+    from jamesd.emulator.firmware import BoardFirmware, _Axis
+
+    fast, ref = BoardFirmware(11, gen), BoardFirmware(11, gen)
+    ref._axis_cycle = types.MethodType(_reference_axis_cycle, ref)
+    rng = random.Random(seed)
+    tables = TABLES[gen]
+    bring_up = [("SET_BCAST_POLICY", struct.pack("<I", 0x47)), ("SET_TLIM", struct.pack("<h", 900))]
+    if gen == "g2":
+        bring_up.insert(0, ("GET_FIRMWARE_VERSION", bytes(tables.can_protocol or (0, 0))))
+        bring_up += [(n, struct.pack("<h", 1)) for n in ("SET_P_GAIN", "SET_D_GAIN", "SET_I_GAIN", "SET_ILIM_GAIN",
+                                                           "SET_OFFSET", "SET_SCALE")]
+        bring_up.append(("SET_CONTROL_MODE", bytes([0x01])))
+    else:
+        bring_up += [("ENABLE_PWM_PAD", b""), ("CONTROLLER_RUN", b"")]
+    ticks = [rng.randint(-4000, 4000), rng.randint(-4000, 4000)]
+    for fw in (fast, ref):
+        fw.set_encoders(*ticks)
+    for name, payload in bring_up:
+        for axis in (0, 1):
+            for fw in (fast, ref):
+                fw.receive(0x00B, bytes([tables.command(name).code | (0x80 if axis else 0)]) + payload)
+    modes = set()
+    for _ in range(2500):
+        if rng.random() < 0.08:
+            name, payload = _random_command(rng, gen)
+            frame = bytes([tables.command(name).code | (0x80 if rng.random() < 0.5 else 0)]) + payload
+            for fw in (fast, ref):
+                fw.receive(0x00B, frame)
+        for k in (0, 1):  # the arm follows roughly, with noise and the odd big jump (int16 speed wrap)
+            target = fast.axes[k].desired - fast.axes[k].enc_offset
+            ticks[k] += (target - ticks[k]) // 20 + rng.randint(-3, 3)
+            if rng.random() < 0.003:
+                ticks[k] += rng.choice((-1, 1)) * rng.randint(33_000, 70_000)
+        out_fast = fast.tick_1ms(tuple(ticks))
+        out_ref = ref.tick_1ms(tuple(ticks))
+        assert (list(out_fast[0]), out_fast[1], fast.bridge) == (list(out_ref[0]), out_ref[1], ref.bridge)
+        for a, b in zip(fast.axes, ref.axes, strict=True):
+            assert {s: getattr(a, s) for s in _Axis.__slots__} == {s: getattr(b, s) for s in _Axis.__slots__}
+            modes.add((a.mode, a.ended))
+    assert len(modes) >= 4  # holding, running trajectories and at least one other mode were exercised
