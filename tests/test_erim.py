@@ -89,6 +89,35 @@ def test_weighted_gradient_matches_finite_differences() -> None:
     assert float(grad @ d) == pytest.approx((wcost(theta + eps * d) - wcost(theta - eps * d)) / (2 * eps), rel=1e-6)
 
 
+def test_relative_cost_weighting_is_the_gradient_of_the_relative_cost() -> None:
+    theta = _theta(seed=24)
+    xi0 = sample_states(np.random.default_rng(25), 6, TINY)
+    w = np.array([1.0, 3.0, 0.5, 2.0, 10.0, 1.0])
+    chain = erim.Chain(TINY, 6)
+    chain.forward(theta, xi0)
+    J = chain.cost().copy()
+    rel = J.mean() / J  # the weights of d/dθ mean_b(J_b(θ) / J_b(θ0)) · mean(J(θ0)) at θ = θ0
+    for given in (None, w):
+        got, want = np.zeros_like(theta), np.zeros_like(theta)
+        chain.loss_grad(theta, xi0, got, given, relative=True)
+        erim.Chain(TINY, 6).loss_grad(theta, xi0, want, rel if given is None else given * rel)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="cost_weighting"):
+        erim.TrainConfig(cost_weighting="log")
+
+
+def test_relative_cost_weighting_trains_from_the_command_line() -> None:
+    args = train_cli.build_parser().parse_args(["--cost-weighting", "relative", "--samples", "2000", "--out", "x.npz"])
+    preset, cfg = train_cli.configure(args)
+    assert cfg.cost_weighting == "relative"
+    assert "cost_weighting" not in erim._identity(preset, erim.TrainConfig())  # older checkpoints stay resumable
+    p = PAPER.replace(name="small", N=10, nu=8)
+    run = erim.TrainConfig(samples=20_000, batch=20, lr=3e-3, lr_final=3e-4, workers=1, seed=3,
+                           cost_weighting="relative")
+    before = erim.heldout_cost(erim.init_params(p.N, p.nu, np.random.default_rng([3, 0])), p, n=500)
+    assert erim.heldout_cost(erim.train(p, run).theta, p, n=500) < 0.6 * before
+
+
 def test_near_target_sampling_scales_and_weights() -> None:
     cfg = erim.TrainConfig(batch=40, near_fraction=0.5, near_scale=0.01)
     xi, w = erim.draw_states(np.random.default_rng(0), 50, cfg, PAPER)

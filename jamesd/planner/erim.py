@@ -207,14 +207,21 @@ class Chain:
         return ctrl + state
 
     def loss_grad(self, theta: np.ndarray, xi0: np.ndarray, grad: np.ndarray,
-                  weights: np.ndarray | None = None) -> None:
+                  weights: np.ndarray | None = None, relative: bool = False) -> None:
         """Forward + backward: writes ∂J̄/∂θ into ``grad`` and λ_0 = ∂J/∂ξ_0 into ``self.lam0``.
 
         J̄ = (1/B) Σ_b w_b J_b, the batch mean with optional per-sample weights ``weights`` [B] (default 1).
+        ``relative``: the weights are further multiplied by mean(J)/J_b with J_b the sample's current cost (held
+        fixed), so the step descends the batch mean of the relative cost J_b / J_b(θ) (see TrainConfig).
         """
         p = self.p
         N, nu = p.N, p.nu
         self.forward(theta, xi0)
+        if relative:
+            J = self.cost()
+            J_mean = float(J.mean())
+            rel = J_mean / np.maximum(J, 1e-12 * J_mean)
+            weights = rel if weights is None else weights * rel
         K = unpack(theta, N, nu)[0]
         R, LT, G, TT, DA1, DA2 = self.R, self.LT, self.G, self.TT, self.DA1, self.DA2
         gT, dT, dH4, C4T = self._gT, self._dT, self._dH4, self._C4T
@@ -310,6 +317,11 @@ class TrainConfig:
             (uniform starts run for 1..rh_horizon steps): trains the chain from the states where the online law
             is evaluated (drawn once per sync block). 0 = off.
         rh_horizon: longest closed loop of those samples (steps).
+        cost_weighting: ``absolute`` (the paper's expected cost) or ``relative``: each sample's gradient weighted
+            by mean(J)/J with J its current chain cost, i.e. the expected relative cost, which the certificate's
+            mean relative gap measures. Both have the same minimiser when the networks can represent the optimal
+            policy; they differ in how the approximation error is spread over states (relative favours the states
+            near the target, whose cost is small).
         precision: ``float64`` or ``float32``: arithmetic of the unrolled chain (parameters, optimiser state and
             gradient accumulation are float64 either way; float32 is ~1.3× faster here).
         workers: training processes (parameter averaging between them).
@@ -331,6 +343,7 @@ class TrainConfig:
     near_scale: float = 0.01
     rh_fraction: float = 0.0
     rh_horizon: int = 150
+    cost_weighting: str = "absolute"
     precision: str = "float64"
     workers: int = 2
     sync_every: int = 20
@@ -339,6 +352,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.precision not in ("float64", "float32"):
             raise ValueError(f"precision must be 'float64' or 'float32', not {self.precision!r}")
+        if self.cost_weighting not in ("absolute", "relative"):
+            raise ValueError(f"cost_weighting must be 'absolute' or 'relative', not {self.cost_weighting!r}")
         if self.optimizer not in ("adam", "sgd"):
             raise ValueError(f"optimizer must be 'adam' or 'sgd', not {self.optimizer!r}")
         for name in ("samples", "batch", "workers", "sync_every"):
@@ -461,6 +476,8 @@ def _identity(p: Preset, cfg: TrainConfig, init: np.ndarray | None = None) -> st
     """What must match for a checkpoint to be resumed (the problem and the run, not the checkpoint interval)."""
     c = asdict(cfg)
     c.pop("checkpoint_every_s")
+    if c["cost_weighting"] == "absolute":  # added later: checkpoints written before it stay resumable
+        c.pop("cost_weighting")
     ident: dict[str, Any] = {"preset": asdict(p), "train": c}
     if init is not None:
         ident["init_sha256"] = hashlib.sha256(np.ascontiguousarray(init, dtype=np.float64).tobytes()).hexdigest()
@@ -521,6 +538,7 @@ def _worker_loop(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, star
     chain = Chain(p, cfg.batch, np.dtype(cfg.precision))
     grad = np.zeros(P)
     steps, every = cfg.steps, cfg.sync_every
+    relative = cfg.cost_weighting == "relative"
     run_cost = float("nan")
     k = start_step
     while k < steps:
@@ -533,7 +551,7 @@ def _worker_loop(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, star
             xi[:, cfg.batch - m_rh:] = rh_states(opt.theta, p, rng, n_here * m_rh, cfg.rh_horizon).reshape(
                 n_here, m_rh, NX)
         for j in range(n_here):
-            chain.loss_grad(opt.theta, xi[j], grad, None if w is None else w[j])
+            chain.loss_grad(opt.theta, xi[j], grad, None if w is None else w[j], relative)
             opt.step(grad, k + j)
         k += n_here
         c = float(chain.cost().mean())

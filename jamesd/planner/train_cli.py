@@ -151,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--near-scale", type=float, help=f"smallest near-target scale (default {d.near_scale:g})")
     ap.add_argument("--rh-fraction", type=float,
                     help=f"fraction of each batch from the current RH closed loop (default {d.rh_fraction:g})")
+    ap.add_argument("--cost-weighting", choices=("absolute", "relative"),
+                    help=f"minimise the expected cost or the expected relative cost J/J_current (default "
+                         f"{d.cost_weighting})")
     ap.add_argument("--precision", choices=("float64", "float32"), help=f"chain arithmetic (default {d.precision})")
     ap.add_argument("--workers", type=int, help=f"training processes (default {d.workers})")
     ap.add_argument("--sync-every", type=int, help=f"steps between parameter averagings (default {d.sync_every})")
@@ -183,7 +186,8 @@ def configure(args: argparse.Namespace) -> tuple[Preset, erim.TrainConfig]:
     cli = {"samples": args.samples, "seed": args.seed, "batch": args.batch, "optimizer": args.optimizer,
            "lr": args.lr, "lr_final": args.lr_final, "momentum": args.momentum, "workers": args.workers,
            "precision": args.precision, "near_fraction": args.near_fraction, "near_scale": args.near_scale,
-           "rh_fraction": args.rh_fraction, "sync_every": args.sync_every, "checkpoint_every_s": args.checkpoint_every}
+           "rh_fraction": args.rh_fraction, "sync_every": args.sync_every, "checkpoint_every_s": args.checkpoint_every,
+           "cost_weighting": args.cost_weighting}
     for key, value in cli.items():
         if value is not None:
             train[key] = coerce_train_field(key, value)
