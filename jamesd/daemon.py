@@ -71,6 +71,11 @@ class Mode(enum.StrEnum):
     FINALIZED = "finalized"
 
 
+# The loop compares with these: an Enum member looked up on its class (Mode.FAULT) costs ~0.3 µs, a global ~0.02 µs.
+_ACTIVE = Mode.ACTIVE
+_FAULT = Mode.FAULT
+
+
 class StartupError(RuntimeError):
     """jamesd could not be configured or activated; the message says what (and which board) failed."""
 
@@ -383,7 +388,7 @@ class Daemon:
         clock.start()
         while True:
             skipped = clock.wait()
-            if self._stop_reason is not None and self.mode != Mode.FAULT:  # signalled during the sleep: no more moves
+            if self._stop_reason is not None and self.mode != _FAULT:  # signalled during the sleep: no more moves
                 log.info("stopping: %s", self._stop_reason)
                 return
             try:
@@ -393,18 +398,20 @@ class Daemon:
                 if self.mode != Mode.FAULT:
                     self._enter_fault(f"internal error: {type(exc).__name__}: {exc}")
             n += 1
-            packed = enc.pack()
-            if self.recorder is not None:
-                self.recorder.write_state(packed)
-            if n % decim == 0 or self.mode == Mode.FAULT:
-                self.zio.state.publish(packed)
+            publish = n % decim == 0 or self.mode == _FAULT
+            if publish or self.recorder is not None:  # (with zenoh.state_decimation > 1 most ticks pack nothing)
+                packed = enc.pack()
+                if self.recorder is not None:
+                    self.recorder.write_state(packed)
+                if publish:
+                    self.zio.state.publish(packed)
             clock.mark(4)
             if status_every and n % status_every == 0:
                 self._status_line()
-            if wd_every and n % wd_every == 0 and self.mode == Mode.ACTIVE:
+            if wd_every and n % wd_every == 0 and self.mode == _ACTIVE:
                 self.notifier.watchdog()
             clock.end_tick()
-            if self.mode == Mode.FAULT:
+            if self.mode == _FAULT:
                 if fault_deadline is None:
                     linger = self.opts.fault_linger_s
                     fault_deadline = clock.time_s() + (cfg.loop.fault_linger_s if linger is None else linger)
@@ -436,7 +443,7 @@ class Daemon:
         q = fb.q
         ql = q.tolist()  # the feedback as floats, once: checks, q_ref update and state fill read these
         qdl = fb.qdot.tolist()
-        if self.mode == Mode.FAULT:
+        if self.mode == _FAULT:
             self._fill_state(msg, ql, qdl, None, None, None)
             for p in (1, 2, 3):
                 clock.mark(p)
@@ -626,7 +633,7 @@ class Daemon:
             p = zt.p_floats
             msg["target"] = list(p)
             if x is not None:
-                msg["err"] = math.sqrt((p[0] - x[0]) ** 2 + (p[1] - x[1]) ** 2 + (p[2] - x[2]) ** 2)
+                msg["err"] = math.dist(p, x)
             msg["target_seq"] = zt.seq
         msg["late_us"] = clock.late_ns * 1e-3
         st = clock.stats

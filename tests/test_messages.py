@@ -113,6 +113,28 @@ def test_state_encoder_roundtrip_has_every_field() -> None:
     assert m.decode_state(enc.pack())["q"][0] == 9.0
 
 
+def test_state_encoder_packs_what_a_plain_packer_packs_and_more() -> None:
+    """The exact-type packer falls back for subclasses and tuples: the same bytes as msgpack's plain packer, and
+    numpy scalars/arrays (which that one refuses) as their plain values; other objects are a clear TypeError."""
+    import enum
+
+    import numpy as np
+
+    class Mode(enum.StrEnum):
+        ACTIVE = "active"
+
+    enc = m.StateEncoder()
+    enc.msg.update(mode=Mode.ACTIVE, t=np.float64(1.5), target=(0.1, 0.2, 0.3), x=(np.float64(0.1), 0.2, 0.3),
+                   faults=[Mode.ACTIVE], err=np.float64(0.25))
+    assert enc.pack() == msgpack.packb(enc.msg, use_bin_type=True)
+    enc.msg.update(tick=np.int64(3), held=np.bool_(True), q=np.arange(4.0))
+    st_ = m.decode_state(enc.pack())
+    assert st_["tick"] == 3 and st_["held"] is True and st_["q"] == [0.0, 1.0, 2.0, 3.0] and st_["mode"] == "active"
+    enc.msg["t"] = object()
+    with pytest.raises(TypeError, match="cannot be packed"):
+        enc.pack()
+
+
 def test_decode_state_rejects_malformed() -> None:
     enc = m.StateEncoder()
     good = m.decode_state(enc.pack())

@@ -60,7 +60,7 @@ class ReferencePlanner:
         self._xi = self._mu0.xi[:NX]  # the network's input buffer (ξ), written in place
         if not (np.array_equal(POS, (0, 2, 4)) and np.array_equal(VEL, (1, 3, 5))):
             raise ValueError(f"ξ order must be [dx, dvx, dy, dvy, dz, dvz] (POS {POS}, VEL {VEL})")
-        self._in_scale = [float(v) for v in net.in_scale]  # the trained box ±in_scale of ξ (m, m/s)
+        self._in_scale = tuple(float(v) for v in net.in_scale)  # the trained box ±in_scale of ξ (m, m/s)
         self._vcap = float(np.min(net.in_scale[VEL]))  # trained velocity range (m/s)
         # The state lives in Python floats (scalar math beats numpy on 3-vectors): x_star, xd_star (tuples, read
         # them, never assign); x_ref, xd_ref, u are array views of one buffer that mirrors it after every step.
@@ -97,6 +97,25 @@ class ReferencePlanner:
         self._tick = 0
         self.active = True
 
+    def _clip_to_box(self, xi: list[float]) -> list[float]:
+        """ξ clipped to the trained box ±in_scale (NaN stays NaN, as with np.clip); counted in ``clipped``."""
+        for j, s in enumerate(self._in_scale):
+            if xi[j] > s:
+                xi[j] = s
+            elif xi[j] < -s:
+                xi[j] = -s
+        self.clipped += 1
+        return xi
+
+    def _speed_cap(self, v: tuple[float, float, float], u: list[float]) -> list[float]:
+        """Zero each u_j that would push |ẋ*_j| beyond the trained velocity range; counted in ``speed_capped``."""
+        cap = self._vcap
+        for j in range(NU):
+            if (v[j] >= cap and u[j] > 0.0) or (v[j] <= -cap and u[j] < 0.0):
+                u[j] = 0.0
+                self.speed_capped += 1
+        return u
+
     def deactivate(self) -> None:
         """Stop planning; the next :meth:`step` re-activates from the measured hand."""
         self.active = False
@@ -130,31 +149,21 @@ class ReferencePlanner:
         if self._tick == 0:
             if self._has_target:
                 t0, t1, t2 = self._target
-                xi = [t0 - x0, -v0, t1 - x1, -v1, t2 - x2, -v2]
+                p0, p1, p2 = t0 - x0, t1 - x1, t2 - x2
             else:  # no valid target yet: hold still where the reference is
-                xi = [0.0, -v0, 0.0, -v1, 0.0, -v2]
-            # outside the trained box (|ξ_j| / in_scale_j > 1; NaN compares False, as in numpy): clip to it
-            box = self._in_scale
-            if (abs(xi[0]) / box[0] > 1.0 or abs(xi[1]) / box[1] > 1.0 or abs(xi[2]) / box[2] > 1.0
-                    or abs(xi[3]) / box[3] > 1.0 or abs(xi[4]) / box[4] > 1.0 or abs(xi[5]) / box[5] > 1.0):
-                for j in range(NX):
-                    if xi[j] > box[j]:
-                        xi[j] = box[j]
-                    elif xi[j] < -box[j]:
-                        xi[j] = -box[j]
-                self.clipped += 1
-            self._xi[:] = xi
+                p0 = p1 = p2 = 0.0
+            s0, s1, s2, s3, s4, s5 = self._in_scale
+            # ξ = [dx, dvx, dy, dvy, dz, dvz]; outside the trained box (|ξ_j| / in_scale_j > 1, NaN compares False
+            # as in numpy) it is clipped to the box
+            if (abs(p0) / s0 > 1.0 or abs(v0) / s1 > 1.0 or abs(p1) / s2 > 1.0 or abs(v1) / s3 > 1.0
+                    or abs(p2) / s4 > 1.0 or abs(v2) / s5 > 1.0):
+                self._xi[:] = self._clip_to_box([p0, -v0, p1, -v1, p2, -v2])
+            else:
+                self._xi[:] = p0, -v0, p1, -v1, p2, -v2
             u0, u1, u2 = self._mu0_eval()
             cap = self._vcap  # speed cap: never accelerate beyond the trained velocity range
-            if (v0 >= cap and u0 > 0.0) or (v0 <= -cap and u0 < 0.0):
-                u0 = 0.0
-                self.speed_capped += 1
-            if (v1 >= cap and u1 > 0.0) or (v1 <= -cap and u1 < 0.0):
-                u1 = 0.0
-                self.speed_capped += 1
-            if (v2 >= cap and u2 > 0.0) or (v2 <= -cap and u2 < 0.0):
-                u2 = 0.0
-                self.speed_capped += 1
+            if abs(v0) >= cap or abs(v1) >= cap or abs(v2) >= cap:  # at the cap (rare)
+                u0, u1, u2 = self._speed_cap((v0, v1, v2), [u0, u1, u2])
             self._u = (u0, u1, u2)
             self.planner_steps += 1
         else:
