@@ -523,7 +523,8 @@ class Daemon:
             if r > q_hi[i]:
                 r = q_hi[i]
             rl[i] = r
-        self._q_ref[:] = rl
+        qr = self._q_ref
+        qr[0], qr[1], qr[2], qr[3] = rl  # item writes: cheaper than a slice assignment, cold or warm
 
     def _check_feedback(self, fb: Any, now: float, q: list[float] | None = None,
                         qdot: list[float] | None = None) -> str | None:

@@ -172,7 +172,8 @@ def _limit(ql: Sequence[float], cl: Sequence[float], dt: float, lol: Sequence[fl
     else:
         scale = 1.0
         out.saturated = limited != 0
-    out.qdot[:] = safe
+    qdot = out.qdot
+    qdot[0], qdot[1], qdot[2], qdot[3] = safe  # item writes: cheaper than a slice assignment, cold or warm
     out.qdot_list = safe
     out.scale = scale
     out.limited = limited

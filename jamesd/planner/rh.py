@@ -67,7 +67,7 @@ class ReferencePlanner:
         self.x_star = (0.0, 0.0, 0.0)  # x* (m)
         self.xd_star = (0.0, 0.0, 0.0)  # ẋ* (m/s)
         self._u = (0.0, 0.0, 0.0)  # held acceleration (m/s²)
-        self._out = np.zeros(3 * NU)  # [x*, ẋ*, u], written with one slice assignment per step
+        self._out = np.zeros(3 * NU)  # [x*, ẋ*, u], written once per step
         self.x_ref = self._out[0:NU]  # x* (m)
         self.xd_ref = self._out[NU:2 * NU]  # ẋ* (m/s)
         self.u = self._out[2 * NU:]  # held acceleration (m/s²)
@@ -155,11 +155,12 @@ class ReferencePlanner:
             s0, s1, s2, s3, s4, s5 = self._in_scale
             # ξ = [dx, dvx, dy, dvy, dz, dvz]; outside the trained box (|ξ_j| / in_scale_j > 1, NaN compares False
             # as in numpy) it is clipped to the box
+            xi = self._xi
             if (abs(p0) / s0 > 1.0 or abs(v0) / s1 > 1.0 or abs(p1) / s2 > 1.0 or abs(v1) / s3 > 1.0
                     or abs(p2) / s4 > 1.0 or abs(v2) / s5 > 1.0):
-                self._xi[:] = self._clip_to_box([p0, -v0, p1, -v1, p2, -v2])
-            else:
-                self._xi[:] = p0, -v0, p1, -v1, p2, -v2
+                xi[0], xi[1], xi[2], xi[3], xi[4], xi[5] = self._clip_to_box([p0, -v0, p1, -v1, p2, -v2])
+            else:  # (numpy item writes: cheaper than a slice assignment, cold or warm)
+                xi[0], xi[1], xi[2], xi[3], xi[4], xi[5] = p0, -v0, p1, -v1, p2, -v2
             u0, u1, u2 = self._mu0_eval()
             cap = self._vcap  # speed cap: never accelerate beyond the trained velocity range
             if abs(v0) >= cap or abs(v1) >= cap or abs(v2) >= cap:  # at the cap (rare)
@@ -180,7 +181,8 @@ class ReferencePlanner:
         v2 += u2 * h
         self.x_star = (x0, x1, x2)
         self.xd_star = (v0, v1, v2)
-        self._out[:] = x0, x1, x2, v0, v1, v2, u0, u1, u2
+        o = self._out
+        o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8] = x0, x1, x2, v0, v1, v2, u0, u1, u2
         self._tick += 1
         if self._tick >= self.ticks_per_step:
             self._tick = 0
