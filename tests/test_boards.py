@@ -663,3 +663,23 @@ def test_reused_command_frames_are_recorded_and_delivered_as_sent(tmp_path: Path
     peer.shutdown()
     logged = [(f.arbitration_id, bytes(f.data)) for f in can.CanutilsLogReader(str(rec))]
     assert got == logged == sent and len(sent) == 8 and sent[:4] != sent[4:]
+
+
+def test_can_codec_benchmark_runs_and_reports_both_paths(tmp_path: Path) -> None:
+    """benchmarks/can_codec.py in a tiny configuration (a smoke test, not a timing test)."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "c.json"
+    r = subprocess.run([sys.executable, str(root / "benchmarks" / "can_codec.py"), "--reps", "50", "--json",
+                        str(out)], capture_output=True, text=True, timeout=120, check=False, cwd=root)
+    assert r.returncode == 0, r.stdout + r.stderr
+    res = json.loads(out.read_text())["results"]["results_us"]
+    for gen, mode in (("g1", "position"), ("g2", "velocity")):
+        assert res[gen]["_frames"] == {"per poll": 12, "command mode": mode}
+        for row in ("poll, fast path", "poll, general decoder", "command"):
+            s = res[gen][row]
+            assert s["n"] == 50 and 0.0 < s["median"] <= s["p99"] <= s["max"], (gen, row)
+    assert "faster than the general decoder" in r.stdout
