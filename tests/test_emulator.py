@@ -169,19 +169,23 @@ def test_skipped_physics_features_change_nothing(monkeypatch: pytest.MonkeyPatch
 
 
 def test_tx_frames_copy_like_python_can_messages() -> None:
-    """TxMessage's cheap deep copy is python-can's: every field, an independent data buffer, a plain Message."""
+    """TxMessage's cheap frame and deep copy are python-can's: every field, an independent data buffer, a plain
+    Message for the receivers."""
     import copy
 
     from jamesd.emulator.emulator import TxMessage
 
+    slots = [name for name in can.Message.__slots__ if name != "__weakref__"]
+    for data in (b"", b"\x05", bytes(range(8))):
+        made, plain = TxMessage.frame(0x1B1, data), can.Message(arbitration_id=0x1B1, data=data, is_extended_id=False)
+        assert {n: getattr(made, n) for n in slots} == {n: getattr(plain, n) for n in slots}
+        assert made.equals(plain) and type(made.data) is bytearray
     for channel in (None, "james", ["a", "list"]):
         sent = TxMessage(arbitration_id=0x1B1, data=b"\x01\x02\x03", is_extended_id=False, channel=channel,
                          timestamp=12.5)
         ours, theirs = copy.deepcopy(sent), can.Message.__deepcopy__(sent, {})
         assert type(ours) is can.Message
-        for name in can.Message.__slots__:
-            if name != "__weakref__":
-                assert getattr(ours, name) == getattr(theirs, name), name
+        assert {n: getattr(ours, n) for n in slots} == {n: getattr(theirs, n) for n in slots}
         assert ours.data is not sent.data
         ours.data[0] = 9
         assert sent.data[0] == 1

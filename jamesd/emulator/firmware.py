@@ -430,10 +430,15 @@ class BoardFirmware:
             return dst == 0x0F and (self.g2 or (arbitration_id >> 4) & 0x0F == 0)
         return False
 
-    def receive(self, arbitration_id: int, data: bytes) -> None:
-        """Queue one received frame (the CAN receive FIFO); it is executed at the start of the next cycle."""
+    def receive(self, arbitration_id: int, data: bytes) -> bool:
+        """Queue one received frame (the CAN receive FIFO); it is executed at the start of the next cycle.
+
+        Returns whether the acceptance filter took it.
+        """
         if self.accepts(arbitration_id):
             self.rx.append((arbitration_id, bytes(data)))
+            return True
+        return False
 
     def handle_frame(self, arbitration_id: int, data: bytes) -> list[Frame]:
         """Execute one frame now, as the CAN handler would; returns the reply frames (possibly none)."""
