@@ -213,10 +213,10 @@ class _Axis:
         self.x0 = 0
         self.xf = 0
         self.dx0 = 0
-        # the quintic's integer coefficients 10d-6v, 15d-8v, 6d-3v (d = xf - x0, v = dx0), set per move
-        self.k3 = 0
-        self.k4 = 0
-        self.k5 = 0
+        # the quintic's coefficients 10d-6v, 15d-8v, 6d-3v (d = xf - x0, v = dx0: integers), set per move
+        self.k3 = 0.0
+        self.k4 = 0.0
+        self.k5 = 0.0
         self.prev_a = 0
         self.tf = 0.0
         self.curtf = 0.0
@@ -250,9 +250,10 @@ class _Axis:
         self.tf = tf
         self.dx0 = v = int(dx0 * tf)
         d = final - current
-        self.k3 = 10 * d - 6 * v
-        self.k4 = 15 * d - 8 * v
-        self.k5 = 6 * d - 3 * v
+        # as floats: t * k converts k anyway (the same exact value), this spares the conversion every ms
+        self.k3 = float(10 * d - 6 * v)
+        self.k4 = float(15 * d - 8 * v)
+        self.k5 = float(6 * d - 3 * v)
         if tf < 1:
             self.abort_trajectory(final)
             self.stepf = 0.0
