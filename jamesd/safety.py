@@ -212,6 +212,8 @@ class SafetyLayer:
         self._ramp = self.qd_max / self.margin if self.margin > 0.0 else math.inf
         self._lo = [0.0] * 4
         self._hi = [0.0] * 4
+        self._free_dt = math.nan  # the hold time _free_lo/_free_hi were computed for
+        self._free_lo = self._free_hi = (math.inf,) * 4
         self.n_calls = 0
         self.n_saturated = 0
         self.n_limited = 0
@@ -224,6 +226,28 @@ class SafetyLayer:
 
     def apply_floats(self, q: Sequence[float], qdot_cmd: Sequence[float], dt: float) -> SafetyResult:
         """:meth:`apply` with ``q`` (rad) and ``qdot_cmd`` (rad/s) as sequences of Python floats (lists, tuples)."""
+        if len(q) == 4 and len(qdot_cmd) == 4:
+            if dt != self._free_dt:
+                self._set_free_range(dt)
+            a0, a1, a2, a3 = self._free_lo
+            b0, b1, b2, b3 = self._free_hi
+            q0, q1, q2, q3 = q
+            c0, c1, c2, c3 = qdot_cmd
+            m = self.qd_max
+            # Fast path, exact: every joint farther from its limits than the distance at which they start to bind
+            # and every |qdot_i| < qd_max, so neither the clamp nor the scaling changes anything (NaN fails here).
+            if (a0 < q0 < b0 and a1 < q1 < b1 and a2 < q2 < b2 and a3 < q3 < b3
+                    and -m < c0 < m and -m < c1 < m and -m < c2 < m and -m < c3 < m):
+                r = self.result
+                qd = r.qdot
+                qd[0], qd[1], qd[2], qd[3] = c0, c1, c2, c3
+                r.qdot_list = [c0, c1, c2, c3]
+                r.saturated = False
+                r.scale = 1.0
+                r.limited = 0
+                r.fault = None
+                self.n_calls += 1
+                return r
         r = _limit(q, qdot_cmd, dt, self.q_min, self.q_max, self.qd_max, self._ramp, self.result)
         self.n_calls += 1
         if r.fault is not None:
@@ -234,6 +258,20 @@ class SafetyLayer:
             if r.limited:
                 self.n_limited += 1
         return r
+
+    def _set_free_range(self, dt: float) -> None:
+        """The joint range where no limit binds a command below qd_max held ``dt`` s (apply_floats' fast path).
+
+        A limit at distance d allows min(qd_max·d/margin, d/dt·(1 − 1e-12)) ≥ qd_max once d ≥ max(margin,
+        qd_max·dt); 0.1 % more covers the rounding of d, ramp and step. A bad dt leaves the range empty.
+        """
+        self._free_dt = dt
+        if not 0.0 < dt < math.inf:
+            self._free_lo = self._free_hi = (math.inf,) * 4
+            return
+        d = 1.001 * max(self.margin, self.qd_max * dt)
+        self._free_lo = tuple(a + d for a in self.q_min)
+        self._free_hi = tuple(b - d for b in self.q_max)
 
     def bounds(self, q: np.ndarray, dt: float) -> tuple[list[float], list[float]]:
         """:func:`velocity_bounds` at q for a command held dt seconds: (lo [4], hi [4]) rad/s.

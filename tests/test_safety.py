@@ -272,3 +272,36 @@ def test_huge_finite_values_are_not_taken_for_non_finite_ones(layer):
     assert res.fault is None and np.max(np.abs(res.qdot)) <= QD_MAX
     res = layer.apply_floats([1e308, 1e308, 0.0, math.nan], [0.0] * 4, DT)
     assert res.fault == FAULT_Q and res.qdot_list == [0.0] * 4 and not res.qdot.any()
+
+
+@pytest.mark.parametrize("margin_deg", [5.0, 0.0])
+def test_apply_floats_fast_path_equals_the_full_rules_at_its_edges(monkeypatch, margin_deg):
+    """apply_floats skips the clamp/scale work when no limit can bind and |qdot| < qd_max; at and around the edge
+    of that region (joint angles a hair inside/outside it, speeds a hair below/above qd_max, several hold times)
+    its result equals limit_command's exactly, and both paths are exercised."""
+    import jamesd.safety as safety_mod
+
+    layer = SafetyLayer(SafetyConfig(limit_margin_deg=margin_deg), Q_MIN, Q_MAX)
+    slow_calls = []
+    real_limit = safety_mod._limit
+    monkeypatch.setattr(safety_mod, "_limit", lambda *a: slow_calls.append(1) or real_limit(*a))
+    rng = np.random.default_rng(12)
+    margin = math.radians(margin_deg)
+    fast = 0
+    for k in range(6000):
+        dt = float(rng.choice([0.005, 0.015, 0.05, 1.0]))
+        edge = 1.001 * max(margin, QD_MAX * dt)
+        q = rng.uniform(Q_MIN + edge, Q_MAX - edge)
+        i = int(rng.integers(4))
+        q[i] = (Q_MIN[i] + edge, Q_MAX[i] - edge)[k % 2] * (1.0 + rng.choice([0.0, 1e-15, -1e-15, 1e-6, -1e-6]))
+        cmd = rng.uniform(-QD_MAX, QD_MAX, 4)
+        cmd[int(rng.integers(4))] = rng.choice([1.0, -1.0]) * QD_MAX * (1.0 + rng.choice([0.0, 1e-16, -1e-16, -1e-3]))
+        before = len(slow_calls)
+        res = layer.apply_floats(q.tolist(), cmd.tolist(), dt)
+        fast += len(slow_calls) == before
+        want = limit_command(q, cmd, dt, Q_MIN, Q_MAX, QD_MAX, margin, SafetyResult())
+        np.testing.assert_array_equal(res.qdot, want.qdot)
+        assert res.qdot_list == want.qdot_list
+        assert (res.saturated, res.scale, res.limited, res.fault) == (want.saturated, want.scale, want.limited,
+                                                                      want.fault)
+    assert 1000 < fast < 5000  # both the fast and the full path ran
