@@ -204,7 +204,7 @@ class SimulatedRun:
         self._drain_sniffer()
         if self.instrument:
             d.kin.fk_jac_floats = self._timed(d.kin.fk_jac_floats, self.kin_us)
-            d.planner.step = self._timed(d.planner.step, self.plan_us)
+            d.planner.step_floats = self._timed(d.planner.step_floats, self.plan_us)
             cb = d.driver.bus
             cb.recv = self._timed(cb.recv, self.bus_rx_us, accumulate=True)
             cb.send = self._timed(cb.send, self.bus_tx_us, accumulate=True)

@@ -15,7 +15,7 @@ Phases (µs per tick, median / p99 / p99.9 / max):
 * decode — the daemon's ``read`` phase: drain and decode every CAN frame (driver.poll), poll the Zenoh target and
   command subscribers;
 * kinematics — ``ArmKinematics.fk_jac_floats`` (Pinocchio FK + Jacobian), timed by a wrapper around the daemon's object;
-* planner — ``ReferencePlanner.step`` (one forward pass of μ0 every planner step, ZOH integration), wrapped too;
+* planner — ``ReferencePlanner.step_floats`` (one forward pass of μ0 every planner step, ZOH integration), wrapped too;
 * checks — the rest of the daemon's ``plan`` phase: feedback watchdogs and finiteness checks;
 * CLIK+safety — the ``clik`` phase (``CLIK.step_floats`` + ``SafetyLayer.apply_floats``);
 * encode — the ``write`` phase: protocol encode and bus send of the joint commands, q_ref update, state fill;

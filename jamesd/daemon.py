@@ -466,10 +466,8 @@ class Daemon:
             self.planner.reset(xl)
             self.clik.reset()
         self._following = follow  # a new target needs nothing more: the RH law re-plans toward it every step
-        planner = self.planner
         if follow:
-            planner.step(zt.p_floats, xl)
-            x_ref, xd_ref = planner.x_star, planner.xd_star  # the reference as floats (its arrays mirror them)
+            x_ref, xd_ref = self.planner.step_floats(zt.p_floats, xl)  # x*, ẋ* as floats
         else:
             x_ref, xd_ref = self._x_hold.tolist(), None
         clock.mark(1)

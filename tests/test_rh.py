@@ -222,3 +222,16 @@ def test_float_hot_path_equals_the_array_formulation_with_clipping_capping_resyn
         assert (new.clipped, new.speed_capped, new.resyncs, new.bad_targets) == (
             ref.clipped, ref.speed_capped, ref.resyncs, ref.bad_targets)
         assert new.clipped > 0 and new.speed_capped > 0 and new.resyncs > 0 and new.bad_targets > 0
+
+
+def test_step_floats_is_step_without_the_arrays() -> None:
+    net = _reach_net()
+    a, b = ReferencePlanner(net, 0.01, 0.05), ReferencePlanner(net, 0.01, 0.05)
+    target, x = (0.2, -0.1, 0.05), [0.0, 0.0, 0.0]
+    a.reset(x)
+    b.reset(x)
+    for _ in range(50):
+        x_ref, xd_ref, _ = a.step(target, x)
+        xs, xds = b.step_floats(target, x)
+        assert xs == tuple(x_ref.tolist()) and xds == tuple(xd_ref.tolist()) and (xs, xds) == (b.x_star, b.xd_star)
+    assert not b.x_ref.any() and not b.xd_ref.any() and not b.u.any()  # as reset left them

@@ -15,8 +15,8 @@ U·dt), so the hand heads for a far target at a trained speed, gets as near as i
 A non-finite target is ignored (the last valid one is kept, or the reference holds still if there was none) and
 counted.
 
-Hot path: :meth:`ReferencePlanner.step` allocates no arrays and works on Python floats (on 3-vectors a numpy call
-costs more than the arithmetic); it returns its internal buffers, which mirror that state.
+Hot path: :meth:`ReferencePlanner.step_floats` works on Python floats (on 3-vectors a numpy call costs more than the
+arithmetic) and returns tuples; :meth:`ReferencePlanner.step` is the same tick returning its internal arrays.
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ class ReferencePlanner:
             ``config.PlannerConfig.resync_distance_m``.
 
     State: ``x_star``, ``xd_star`` (tuples of 3 floats, m and m/s: the reference itself, replaced each step) and
-    ``x_ref``, ``xd_ref``, ``u`` (arrays [3] mirroring x*, ẋ* and the held acceleration after each step).
+    ``x_ref``, ``xd_ref``, ``u`` (arrays [3]: x*, ẋ* and the held acceleration as of the last :meth:`step` or
+    :meth:`reset`; :meth:`step_floats`, the same tick without them, leaves them alone).
 
     Counters (ints, for the status line): ``planner_steps`` (μ_0 evaluations), ``resyncs``, ``bad_targets``
     (non-finite targets ignored), ``clipped`` (planner steps whose ξ left the trained box), ``speed_capped``
@@ -63,7 +64,7 @@ class ReferencePlanner:
         self._in_scale = tuple(float(v) for v in net.in_scale)  # the trained box ±in_scale of ξ (m, m/s)
         self._vcap = float(np.min(net.in_scale[VEL]))  # trained velocity range (m/s)
         # The state lives in Python floats (scalar math beats numpy on 3-vectors): x_star, xd_star (tuples, read
-        # them, never assign); x_ref, xd_ref, u are array views of one buffer that mirrors it after every step.
+        # them, never assign); x_ref, xd_ref, u are array views of one buffer that step() writes from it.
         self.x_star = (0.0, 0.0, 0.0)  # x* (m)
         self.xd_star = (0.0, 0.0, 0.0)  # ẋ* (m/s)
         self._u = (0.0, 0.0, 0.0)  # held acceleration (m/s²)
@@ -128,6 +129,17 @@ class ReferencePlanner:
         velocity, used only when re-syncing): float arrays [3] or sequences of 3 Python floats. The returned arrays
         are internal buffers, overwritten next tick.
         """
+        (x0, x1, x2), (v0, v1, v2) = self.step_floats(target, x_meas, xd_meas)
+        u0, u1, u2 = self._u
+        o = self._out  # (numpy item writes: cheaper than a slice assignment, cold or warm)
+        o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8] = x0, x1, x2, v0, v1, v2, u0, u1, u2
+        return self.x_ref, self.xd_ref, self.u
+
+    def step_floats(self, target: np.ndarray | Sequence[float], x_meas: np.ndarray | Sequence[float],
+                    xd_meas: np.ndarray | Sequence[float] | None = None) -> tuple[tuple[float, float, float],
+                                                                                 tuple[float, float, float]]:
+        """:meth:`step` without the arrays (the daemon's hot path): returns (x*, ẋ*) as tuples of floats (m, m/s),
+        the new ``x_star``/``xd_star``; ``x_ref``, ``xd_ref`` and ``u`` are left as they were."""
         if not self.active:
             self.reset(x_meas, xd_meas)
         m0, m1, m2 = x_meas.tolist() if isinstance(x_meas, np.ndarray) else x_meas
@@ -179,11 +191,9 @@ class ReferencePlanner:
         v0 += u0 * h
         v1 += u1 * h
         v2 += u2 * h
-        self.x_star = (x0, x1, x2)
-        self.xd_star = (v0, v1, v2)
-        o = self._out
-        o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8] = x0, x1, x2, v0, v1, v2, u0, u1, u2
         self._tick += 1
         if self._tick >= self.ticks_per_step:
             self._tick = 0
-        return self.x_ref, self.xd_ref, self.u
+        xs = self.x_star = (x0, x1, x2)
+        xds = self.xd_star = (v0, v1, v2)
+        return xs, xds
