@@ -77,11 +77,12 @@ class TxMessage(can.Message):
     """A frame the emulator sends: a :class:`can.Message` that is cheap to make and to deep-copy.
 
     python-can's ``virtual`` bus deep-copies every frame once per receiving bus object, and
-    ``Message.__deepcopy__`` copies the data bytearray through :func:`copy.deepcopy`, ≈10 µs a frame on this VM.
+    ``Message.__deepcopy__`` copies the data bytearray through :func:`copy.deepcopy`: ≈13 µs a frame on this VM.
     Both the frame (:meth:`frame`) and its copy (a plain :class:`can.Message`, every field of python-can's own
     ``__deepcopy__``, a new data bytearray) set the message's slots directly instead of going through
-    ``Message.__init__``'s keyword arguments: ≈2 µs instead of ≈6 µs per frame. ``tests/test_emulator.py`` checks
-    every slot against python-can's own constructor and copy (a field a newer python-can adds fails it).
+    ``Message.__init__``'s keyword arguments: the copy ≈3 µs, the frame 0.9 instead of 1.4 µs.
+    ``tests/test_emulator.py`` checks every slot against python-can's own constructor and copy (a field a newer
+    python-can adds fails it).
     """
 
     __slots__ = ()
@@ -191,7 +192,6 @@ class Emulator:
         self._debt_ms = 0.0
         self._rng = random.Random(self.faults.seed)
         self._delayed: deque[tuple[int, int, bytes]] = deque()
-        self._stuck: dict[int, int] = {}  # joint -> frozen ticks
         self._silent: set[int] = set()
         self._events = self._schedule()
         self._faulty_tx = bool(self.faults.drop or self.faults.corrupt or self.faults.delay_ms)
@@ -440,7 +440,6 @@ class Emulator:
     def _freeze(self, joint: int) -> None:
         """Stuck encoder: the joint's reading stays at its present ticks (its wiring term becomes a constant)."""
         frozen = self.arm.encoder_ticks()[joint]
-        self._stuck[joint] = frozen
         for entry in self._wiring:
             for axis in (0, 1):
                 if entry[1 + axis] == joint:
