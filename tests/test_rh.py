@@ -200,18 +200,23 @@ def test_float_hot_path_equals_the_array_formulation_with_clipping_capping_resyn
     from float sequences alike."""
     net = _reach_net()
     rng = np.random.default_rng(7)
-    for as_floats in (False, True):
+    bad = (math.nan, 0.0, 0.0)
+    for inputs in ("arrays", "floats", "kept tuple"):  # "kept tuple": the same object until it changes, as the daemon
         new, ref = ReferencePlanner(net, 0.01, 0.05), _ArrayPlanner(net, 0.01, 0.05)
         x = np.zeros(3)
         target = np.zeros(3)
+        kept = tuple(target.tolist())
         for k in range(1500):
             if k % 150 == 0:
                 target = rng.normal(0.0, 0.3 if k % 300 else 3.0, 3)
-            sent = np.array([np.nan, 0.0, 0.0]) if k % 97 == 5 else target
+                kept = tuple(target.tolist())
+            sent = np.array(bad) if k % 97 == 5 else target
             if k % 400 < 300:  # the arm lags the reference; then it is blocked
                 x = x + 0.5 * (ref.x_ref - x)
-            if as_floats:
+            if inputs == "floats":
                 x_ref, xd_ref, u = new.step(tuple(sent.tolist()), x.tolist())
+            elif inputs == "kept tuple":
+                x_ref, xd_ref, u = new.step(bad if k % 97 == 5 else kept, x.tolist())
             else:
                 x_ref, xd_ref, u = new.step(sent, x)
             ref.step(sent, x)

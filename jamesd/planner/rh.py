@@ -72,7 +72,7 @@ class ReferencePlanner:
         self.x_ref = self._out[0:NU]  # x* (m)
         self.xd_ref = self._out[NU:2 * NU]  # ẋ* (m/s)
         self.u = self._out[2 * NU:]  # held acceleration (m/s²)
-        self._target = (0.0, 0.0, 0.0)  # last valid target (m)
+        self._target: tuple[float, ...] | None = None  # last valid target (m)
         self._has_target = False
         self._h = self.period_s
         self._half_h2 = 0.5 * self.period_s ** 2
@@ -152,12 +152,13 @@ class ReferencePlanner:
             self.resyncs += 1
             x0, x1, x2 = self.x_star
         v0, v1, v2 = self.xd_star
-        t = target.tolist() if isinstance(target, np.ndarray) else target
-        if math.isfinite(t[0] * t[0] + t[1] * t[1] + t[2] * t[2]):
-            self._target = t
-            self._has_target = True
-        else:
-            self.bad_targets += 1
+        if target is not self._target:  # the very tuple kept last tick is already checked (tuples are immutable)
+            t = target.tolist() if isinstance(target, np.ndarray) else target
+            if math.isfinite(t[0] * t[0] + t[1] * t[1] + t[2] * t[2]):
+                self._target = tuple(t)
+                self._has_target = True
+            else:
+                self.bad_targets += 1
         if self._tick == 0:
             if self._has_target:
                 t0, t1, t2 = self._target
