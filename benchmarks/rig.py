@@ -25,6 +25,7 @@ import os
 import socket
 import time
 from collections.abc import Callable, Sequence
+from types import SimpleNamespace
 from typing import Any
 
 import can
@@ -143,10 +144,10 @@ class SimulatedRun:
         self._sniffer = (can.Bus(interface="virtual", channel=channel, receive_own_messages=False) if sniff
                          else None)
         self.bus = BusCount()
-        self.kin_us = np.zeros(ticks + 8)
-        self.plan_us = np.zeros(ticks + 8)
-        self.bus_rx_us = np.zeros(ticks + 8)
-        self.bus_tx_us = np.zeros(ticks + 8)
+        self.kin_ns = [0] * (ticks + 8)  # per-tick call times (ns, Python ints: a cheap store in the wrapper)
+        self.plan_ns = [0] * (ticks + 8)
+        self.bus_rx_ns = [0] * (ticks + 8)
+        self.bus_tx_ns = [0] * (ticks + 8)
         self._sleeps = 0
         self._sim_ns: int | None = None
         self._seq = 0
@@ -203,14 +204,14 @@ class SimulatedRun:
                 d.driver.bus.send(d.driver.codec.encode("SET_BCAST_POLICY", b, 0, self.broadcast_mask))
         self._drain_sniffer()
         if self.instrument:
-            d.kin.fk_jac_floats = self._timed(d.kin.fk_jac_floats, self.kin_us)
-            d.planner.step_floats = self._timed(d.planner.step_floats, self.plan_us)
+            d.kin.fk_jac_floats = self._timed(d.kin.fk_jac_floats, self.kin_ns)
+            d.planner.step_floats = self._timed(d.planner.step_floats, self.plan_ns)
             cb = d.driver.bus
-            cb.recv = self._timed(cb.recv, self.bus_rx_us, accumulate=True)
-            cb.send = self._timed(cb.send, self.bus_tx_us, accumulate=True)
+            cb.recv = self._timed(cb.recv, self.bus_rx_ns)
+            cb.send = self._timed(cb.send, self.bus_tx_ns)
 
-    def _timed(self, fn: Callable[..., Any], out: np.ndarray, accumulate: bool = False) -> Callable[..., Any]:
-        """``fn`` wrapped to store (or add up) its call time in ``out[tick]`` (µs)."""
+    def _timed(self, fn: Callable[..., Any], out: list[int]) -> Callable[..., Any]:
+        """``fn`` wrapped to add its call time to ``out[tick]`` (ns); see :func:`timer_overhead_ns` for its cost."""
         clock = time.perf_counter_ns
         stats = self.stats
         cap = len(out)
@@ -218,12 +219,10 @@ class SimulatedRun:
         def timed(*args: Any, **kwargs: Any) -> Any:
             t0 = clock()
             r = fn(*args, **kwargs)
+            t1 = clock()
             i = stats.count
             if i < cap:
-                if accumulate:
-                    out[i] += (clock() - t0) * 1e-3
-                else:
-                    out[i] = (clock() - t0) * 1e-3
+                out[i] += t1 - t0
             return r
 
         return timed
@@ -270,8 +269,40 @@ class SimulatedRun:
         out = {name: ph[:, j].copy() for j, name in enumerate(self.stats.phases)}
         out["total"] = ph.sum(axis=1)
         if self.instrument:
-            out["kinematics"] = self.kin_us[w:n].copy()
-            out["planner"] = self.plan_us[w:n].copy()
-            out["bus_recv"] = self.bus_rx_us[w:n].copy()
-            out["bus_send"] = self.bus_tx_us[w:n].copy()
+            out["kinematics"] = np.asarray(self.kin_ns[w:n], dtype=float) * 1e-3
+            out["planner"] = np.asarray(self.plan_ns[w:n], dtype=float) * 1e-3
+            out["bus_recv"] = np.asarray(self.bus_rx_ns[w:n], dtype=float) * 1e-3
+            out["bus_send"] = np.asarray(self.bus_tx_ns[w:n], dtype=float) * 1e-3
         return out
+
+
+def timer_overhead_ns(calls: int = 20000) -> float:
+    """Median extra cost (ns) of one call through :meth:`SimulatedRun._timed`'s wrapper, on a no-op function."""
+    clock = time.perf_counter_ns
+    stats = SimpleNamespace(count=0)  # the wrapper's work, exactly: a clock pair, an attribute read, a list add
+    acc = [0]
+    cap = len(acc)
+
+    def noop(*args: Any) -> None:
+        return None
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        t0 = clock()
+        r = noop(*args, **kwargs)
+        t1 = clock()
+        i = stats.count
+        if i < cap:
+            acc[i] += t1 - t0
+        return r
+
+    per = []
+    for _ in range(15):
+        t0 = clock()
+        for _ in range(calls):
+            timed(0.0)
+        t1 = clock()
+        for _ in range(calls):
+            noop(0.0)
+        t2 = clock()
+        per.append(((t1 - t0) - (t2 - t1)) / calls)
+    return float(np.median(per))

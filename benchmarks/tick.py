@@ -22,9 +22,14 @@ Phases (µs per tick, median / p99 / p99.9 / max):
 * publish — the ``publish`` phase: state message pack and Zenoh publish;
 * total — the sum of the daemon's five phases;
 * of which bus recv / bus send — the time inside the CAN bus object's recv calls (part of decode) and send calls
-  (part of encode). On python-can's
-  ``virtual`` bus every send deep-copies the frame per receiver and every recv goes through a ``queue.Queue``;
-  a SocketCAN bus costs one system call per frame instead.
+  (part of encode). On python-can's ``virtual`` bus every send deep-copies the frame per receiver and every recv
+  goes through a ``queue.Queue``; a SocketCAN bus costs one system call per frame instead;
+* total without bus I/O — the tick minus those two: the daemon's own compute.
+
+Two identical runs: the phases and the total come from one with nothing but the daemon's own phase marks (what
+runs on the robot); kinematics, planner, checks and the bus rows (marked ``*``) from one with timing wrappers
+around those calls. A wrapper costs about 1 µs per call on this VM (printed; ~17 calls per tick), so the starred
+rows err on the high side and the unstarred ones carry no instrumentation.
 
 By default the run uses the daemon's real-time setup (``loop.realtime``: SCHED_FIFO, mlockall, gc.freeze), as
 the daemon does after start-up; ``--no-rt`` measures without it.
@@ -42,29 +47,46 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import format_table, machine_info, machine_line, stats_us, write_json
-from rig import SimulatedRun, bench_config
+from rig import SimulatedRun, bench_config, timer_overhead_ns
 
 GOAL_MEDIAN_US = 150.0
 GOAL_P999_US = 1000.0
 ROWS = ("decode", "kinematics", "planner", "checks", "CLIK+safety", "encode", "publish", "total",
-        "of which bus recv", "of which bus send")
+        "of which bus recv", "of which bus send", "total without bus I/O")
+#: Rows from the instrumented run (the others come from the run without timing wrappers).
+SPLIT_ROWS = ("kinematics", "planner", "checks", "of which bus recv", "of which bus send", "total without bus I/O")
+
+
+def _run(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool, instrument: bool) -> SimulatedRun:
+    return SimulatedRun(bench_config(period_ms, realtime=rt), firmware=firmware, ticks=ticks + warmup,
+                        warmup_ticks=warmup, sniff=False, instrument=instrument).run()
 
 
 def measure(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool) -> dict[str, dict[str, float]]:
-    """Run the daemon for ``ticks`` ticks in simulated time; per-phase statistics (µs)."""
-    run = SimulatedRun(bench_config(period_ms, realtime=rt), firmware=firmware, ticks=ticks + warmup,
-                       warmup_ticks=warmup, sniff=False).run()
-    s = run.phase_samples()
+    """Run the daemon twice for ``ticks`` ticks in simulated time; per-phase statistics (µs).
+
+    The phases and the total come from a run with only the daemon's own phase marks (what runs on the robot); the
+    split of the plan phase (kinematics, planner, checks) and the time inside the CAN bus object come from a second,
+    identical run with timing wrappers around those calls (each wrapper adds :func:`rig.timer_overhead_ns` to the
+    phase it sits in, so that run's "total without bus I/O" errs on the high side).
+    """
+    plain = _run(ticks, period_ms, firmware, warmup, rt, instrument=False)
+    timed = _run(ticks, period_ms, firmware, warmup, rt, instrument=True)
+    a, b = plain.phase_samples(), timed.phase_samples()
     samples = {
-        "decode": s["read"], "kinematics": s["kinematics"], "planner": s["planner"],
-        "checks": np.maximum(s["plan"] - s["kinematics"] - s["planner"], 0.0),
-        "CLIK+safety": s["clik"], "encode": s["write"], "publish": s["publish"], "total": s["total"],
-        "of which bus recv": s["bus_recv"], "of which bus send": s["bus_send"],
+        "decode": a["read"], "CLIK+safety": a["clik"], "encode": a["write"], "publish": a["publish"],
+        "total": a["total"],
+        "kinematics": b["kinematics"], "planner": b["planner"],
+        "checks": np.maximum(b["plan"] - b["kinematics"] - b["planner"], 0.0),
+        "of which bus recv": b["bus_recv"], "of which bus send": b["bus_send"],
+        "total without bus I/O": b["total"] - b["bus_recv"] - b["bus_send"],
     }
     out = {name: stats_us(samples[name]) for name in ROWS}
-    out["_run"] = {"overruns": run.stats.overruns, "skipped": run.stats.skipped,
-                   "planner_steps": run.daemon.planner.planner_steps, "saturated_ticks": run.daemon.safety.n_saturated,
-                   "driver_mode": run.daemon.driver.mode}
+    out["_run"] = {"overruns": plain.stats.overruns + timed.stats.overruns,
+                   "skipped": plain.stats.skipped + timed.stats.skipped,
+                   "planner_steps": plain.daemon.planner.planner_steps,
+                   "saturated_ticks": plain.daemon.safety.n_saturated, "driver_mode": plain.daemon.driver.mode,
+                   "timer_overhead_us": timer_overhead_ns() * 1e-3}
     return out
 
 
@@ -86,8 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"jamesd tick compute time by phase (µs), {args.ticks} ticks at {args.period_ms:g} ms, "
           f"{args.firmware.upper()} boards in {info['driver_mode']} mode, emulator excluded, "
           f"{'without' if args.no_rt else 'with'} the RT setup")
-    rows = [(name, res[name]["median"], res[name]["p99"], res[name]["p99.9"], res[name]["max"]) for name in ROWS]
+    rows = [(name + (" *" if name in SPLIT_ROWS else ""), res[name]["median"], res[name]["p99"], res[name]["p99.9"],
+             res[name]["max"]) for name in ROWS]
     print(format_table(("phase", "median", "p99", "p99.9", "max"), rows))
+    print(f"* from the second run, with timing wrappers around kinematics, planner and every bus recv/send "
+          f"({info['timer_overhead_us']:.2f} µs per wrapped call, included)")
     tot = res["total"]
     ok = tot["median"] <= GOAL_MEDIAN_US and tot["p99.9"] <= GOAL_P999_US
     print(f"goal (total median ≤ {GOAL_MEDIAN_US:g} µs, p99.9 ≤ {GOAL_P999_US:g} µs): "
