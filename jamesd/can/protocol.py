@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import can
 
+from jamesd.can.frame import Frame
 from jamesd.can.tables import CommandSpec, GenerationTables, Layout, ProtocolTables, load_tables
 
 __all__ = [
@@ -355,7 +356,7 @@ class Codec:
         data = bytearray(7)
         data[0] = self._pos_move.code | (self._axis_bit if channel else 0)
         self._s_pos.pack_into(data, 1, saturate(ticks, I32_MIN, I32_MAX), max(1, min(I16_MAX, speed)))
-        return can.Message(arbitration_id=self.command_id(board), data=data, is_extended_id=False)
+        return Frame.standard(self.command_id(board), data)
 
     def velocity_move(self, board: int, channel: int, velocity: int, accel: int) -> can.Message:
         """VELOCITY_MOVE with ``velocity`` and ``accel`` in wire units (int16-saturated; accel at least 1)."""
@@ -363,7 +364,7 @@ class Codec:
         data[0] = self._vel_move.code | (self._axis_bit if channel else 0)
         v = I16_MAX if velocity > I16_MAX else (I16_MIN if velocity < I16_MIN else velocity)
         self._s_vel.pack_into(data, 1, v, max(1, min(I16_MAX, accel)))
-        return can.Message(arbitration_id=self.command_id(board), data=data, is_extended_id=False)
+        return Frame.standard(self.command_id(board), data)
 
     def discovery(self, board: int) -> can.Message:
         """Bootloader discovery (class 7, data [0xFF]) to ``board`` (15 = every board on the bus).
@@ -422,7 +423,7 @@ class Codec:
 
     @staticmethod
     def _message(aid: int, data: bytes) -> can.Message:
-        return can.Message(arbitration_id=aid, data=data, is_extended_id=False)
+        return Frame.standard(aid, data)  # a can.Message that python-can's virtual bus copies cheaply
 
     # ---------------------------------------------------------------------------------------------------------
     # decoding
