@@ -784,3 +784,23 @@ def test_q0_descent_under_the_clik_gain_has_no_chatter() -> None:
     finally:
         pc.bus.shutdown()
         ebus.shutdown()
+
+
+def test_the_benchmark_runs_every_scenario_and_prints_the_goal() -> None:
+    """benchmarks/emulator.py as a user runs it (tiny configuration): every scenario with its real-time factors,
+    the goal column, and the cost of each piece of a cycle."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, str(root / "benchmarks" / "emulator.py"), "--seconds", "0.05", "--repeat", "1"],
+                       capture_output=True, text=True, timeout=120, check=False, cwd=root)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows = [ln for ln in r.stdout.splitlines() if ln.startswith(("holding", "moving"))]
+    assert len(rows) == 5
+    for row in rows:
+        rtf = [float(x[:-1]) for x in row.split() if x.endswith("x") and x[:-1].replace(".", "").isdigit()]
+        assert len(rtf) == 5 and all(v > 0 for v in rtf), row  # median, min, max, CPU, loop
+        assert row.endswith(("met", "not met"))
+    assert [float(ln.split()[-1]) > 0 for ln in r.stdout.splitlines() if "mj_step" in ln] == [True]
+    assert "load average" in r.stdout
