@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import can
 import mujoco
 
+from jamesd.can.frame import Frame
 from jamesd.can.tables import load_tables
 from jamesd.config import RobotConfig
 from jamesd.emulator.emulator import Emulator
@@ -48,7 +49,8 @@ _channels = itertools.count()
 
 
 class _Pc:
-    """The PC's end of the virtual bus: commands by name, with the codes looked up once."""
+    """The PC's end of the virtual bus: commands by name (codes looked up once), sent as jamesd's codec sends them
+    (:class:`~jamesd.can.frame.Frame`)."""
 
     def __init__(self, bus: can.BusABC, gen: str) -> None:
         self.bus = bus
@@ -57,7 +59,7 @@ class _Pc:
 
     def cmd(self, board: int, name: str, axis: int, payload: bytes = b"") -> None:
         code = self._codes[name] | (0x80 if axis else 0)
-        self.bus.send(can.Message(arbitration_id=board, data=bytes([code]) + payload, is_extended_id=False))
+        self.bus.send(Frame.standard(board, bytes([code]) + payload))
 
     def drain(self) -> int:
         n = 0

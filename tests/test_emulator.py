@@ -168,37 +168,24 @@ def test_skipped_physics_features_change_nothing(monkeypatch: pytest.MonkeyPatch
     assert math.degrees(fast.q_rad()[3]) == pytest.approx(stop, abs=3.0)  # it reached the stop
 
 
-def test_tx_frames_copy_like_python_can_messages() -> None:
-    """TxMessage's cheap frame and deep copy are python-can's: every field, an independent data buffer, a plain
-    Message for the receivers."""
-    import copy
-
-    from jamesd.emulator.emulator import TxMessage
-
-    slots = [name for name in can.Message.__slots__ if name != "__weakref__"]
-    for data in (b"", b"\x05", bytes(range(8))):
-        made, plain = TxMessage.frame(0x1B1, data), can.Message(arbitration_id=0x1B1, data=data, is_extended_id=False)
-        assert {n: getattr(made, n) for n in slots} == {n: getattr(plain, n) for n in slots}
-        assert made.equals(plain) and type(made.data) is bytearray
-    for channel in (None, "james", ["a", "list"]):
-        sent = TxMessage(arbitration_id=0x1B1, data=b"\x01\x02\x03", is_extended_id=False, channel=channel,
-                         timestamp=12.5)
-        ours, theirs = copy.deepcopy(sent), can.Message.__deepcopy__(sent, {})
-        assert type(ours) is can.Message
-        assert {n: getattr(ours, n) for n in slots} == {n: getattr(theirs, n) for n in slots}
-        assert ours.data is not sent.data
-        ours.data[0] = 9
-        assert sent.data[0] == 1
-        if channel is not None and not isinstance(channel, str):
-            assert ours.channel is not channel
-    a, b = can.Bus(interface="virtual", channel="tx-copy"), can.Bus(interface="virtual", channel="tx-copy")
+def test_sent_frames_arrive_as_plain_independent_messages() -> None:
+    """The emulator sends jamesd.can.frame.Frame (cheap to copy); each receiver gets a plain can.Message with its
+    own data buffer, as python-can's own frames arrive."""
+    p = Pc()
     try:
-        a.send(TxMessage(arbitration_id=0x1B1, data=bytes(8), is_extended_id=False))
-        got = b.recv(1.0)
-        assert type(got) is can.Message and got.arbitration_id == 0x1B1 and got.data == bytes(8) and got.is_rx
+        p.send(11, "SET_BCAST_POLICY", 0, struct.pack("<I", 1))
+        other = can.Bus(interface="virtual", channel=p.bus.channel_id)  # a second receiver, after the command
+        p.emu.advance(0.01)
+        a, b = p.bus.recv(1.0), other.recv(1.0)
+        for msg in (a, b):
+            assert type(msg) is can.Message and msg.is_rx and not msg.is_extended_id
+            assert msg.arbitration_id == _pos_id(11) and len(msg.data) == 8 and msg.dlc == 8
+        assert a.data == b.data and a.data is not b.data
+        a.data[0] ^= 0xFF
+        assert a.data != b.data
+        other.shutdown()
     finally:
-        a.shutdown()
-        b.shutdown()
+        p.close()
 
 
 def test_a_board_channel_without_a_joint_reads_zero_and_drives_nothing() -> None:

@@ -17,7 +17,6 @@ Two ways to run it:
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
 import math
@@ -31,6 +30,7 @@ from typing import Any
 
 import can
 
+from jamesd.can.frame import Frame
 from jamesd.config import Config, RobotConfig
 from jamesd.emulator.arm import ArmOptions, ArmPhysics, MotorModel
 from jamesd.emulator.faults import AXIS_FAULTS, BOARD_FAULTS, FaultConfig
@@ -71,59 +71,6 @@ class EmulatorStats:
     silenced: int = 0
     late_cycles: int = 0
     skipped_ms: int = 0
-
-
-class TxMessage(can.Message):
-    """A frame the emulator sends: a :class:`can.Message` that is cheap to make and to deep-copy.
-
-    python-can's ``virtual`` bus deep-copies every frame once per receiving bus object, and
-    ``Message.__deepcopy__`` copies the data bytearray through :func:`copy.deepcopy`: ≈13 µs a frame on this VM.
-    Both the frame (:meth:`frame`) and its copy (a plain :class:`can.Message`, every field of python-can's own
-    ``__deepcopy__``, a new data bytearray) set the message's slots directly instead of going through
-    ``Message.__init__``'s keyword arguments: the copy ≈3 µs, the frame 0.9 instead of 1.4 µs.
-    ``tests/test_emulator.py`` checks every slot against python-can's own constructor and copy (a field a newer
-    python-can adds fails it).
-    """
-
-    __slots__ = ()
-
-    @classmethod
-    def frame(cls, ident: int, data: bytes) -> TxMessage:
-        """The frame ``can.Message(arbitration_id=ident, data=data, is_extended_id=False)`` (11-bit identifier)."""
-        m = _new_object(cls)
-        m.timestamp = 0.0
-        m.arbitration_id = ident
-        m.is_extended_id = False
-        m.is_remote_frame = False
-        m.is_error_frame = False
-        m.channel = None
-        m.is_fd = False
-        m.is_rx = True
-        m.bitrate_switch = False
-        m.error_state_indicator = False
-        m.data = bytearray(data)
-        m.dlc = len(data)
-        return m
-
-    def __deepcopy__(self, memo: dict[int, Any] | None) -> can.Message:
-        m = _new_object(can.Message)
-        m.timestamp = self.timestamp
-        m.arbitration_id = self.arbitration_id
-        m.is_extended_id = self.is_extended_id
-        m.is_remote_frame = self.is_remote_frame
-        m.is_error_frame = self.is_error_frame
-        channel = self.channel
-        m.channel = channel if channel is None else copy.deepcopy(channel, memo)
-        m.is_fd = self.is_fd
-        m.is_rx = self.is_rx
-        m.bitrate_switch = self.bitrate_switch
-        m.error_state_indicator = self.error_state_indicator
-        m.data = bytearray(self.data)
-        m.dlc = self.dlc
-        return m
-
-
-_new_object = object.__new__  # a Message without running __init__; TxMessage sets every slot itself
 
 
 class Emulator:
@@ -343,7 +290,7 @@ class Emulator:
 
     def _transmit(self, ident: int, data: bytes) -> None:
         try:
-            self.bus.send(TxMessage.frame(ident, data))
+            self.bus.send(Frame.standard(ident, data))  # cheap to deep-copy on python-can's virtual bus
         except can.CanError as exc:
             self.stats.tx_errors += 1
             if self.stats.tx_errors == 1:
