@@ -452,7 +452,8 @@ class Daemon:
         xl = None
         if fault is None:
             xl, Jl = self.kin.fk_jac_floats(q)
-            if not (math.isfinite(xl[0]) and math.isfinite(xl[1]) and math.isfinite(xl[2])):
+            # (the sum is non-finite when a term is; only a finite overflow needs the terms one by one)
+            if not math.isfinite(xl[0] + xl[1] + xl[2]) and not all(map(math.isfinite, xl)):
                 fault = "non-finite hand position"
         if fault is not None:
             self._enter_fault(fault)
@@ -496,8 +497,8 @@ class Daemon:
             qr[:] = self._q_hold
             self._q_ref_l[:] = self._q_hold.tolist()
             self.driver.command(self._zero_cmd, qr, now)
-        clock.mark(3)
-        self._fill_state(msg, ql, qdl, xl, x_ref, xd_ref)
+        t_ns = clock.mark(3)
+        self._fill_state(msg, ql, qdl, xl, x_ref, xd_ref, (t_ns - clock.t0_ns) * 1e-9)  # t: the clock just read
 
     def _advance_q_ref(self, qdot: Sequence[float], q: Sequence[float], dt: float) -> None:
         """q_ref += qdot·dt (rad), then clipped to the band q ± loop.reference_band_deg and to the joint limits.
@@ -604,15 +605,16 @@ class Daemon:
             log.info("resume: operator command")
 
     def _fill_state(self, msg: dict[str, Any], q: list[float], qd: list[float], x: list[float] | None,
-                    x_ref: Sequence[float] | None, xd_ref: Sequence[float] | None) -> None:
+                    x_ref: Sequence[float] | None, xd_ref: Sequence[float] | None, t: float | None = None) -> None:
         """Write this tick into the state message: ``q`` (rad) and ``qd`` (rad/s) the feedback as float lists,
-        ``x`` the hand (m, list) when known, ``x_ref``/``xd_ref`` the reference (m, m/s) when planned.
+        ``x`` the hand (m, list) when known, ``x_ref``/``xd_ref`` the reference (m, m/s) when planned, ``t`` the
+        loop time now (s; read from the clock when not given).
 
         Per-tick code: scalar unpacking and in-place slice writes (a list comprehension costs ~3x more here).
         """
         clock = self.clock
         zt = self.zio.target
-        msg["t"] = clock.time_s()
+        msg["t"] = clock.time_s() if t is None else t
         msg["tick"] = clock.tick
         msg["mode"] = self.mode._value_  # the enum's plain attribute: .value is a slow descriptor
         msg["held"] = self._held

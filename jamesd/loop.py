@@ -257,11 +257,13 @@ class RateClock:
         self._mark_ns = wake
         return skipped
 
-    def mark(self, phase: int) -> None:
-        """Record the time since the previous mark (or the wake-up) as phase ``phase`` of this tick."""
+    def mark(self, phase: int) -> int:
+        """Record the time since the previous mark (or the wake-up) as phase ``phase`` of this tick; returns the
+        clock reading it took (ns, the clock's own scale: :meth:`time_s` of that instant is (it − t0_ns)·1e-9)."""
         now = self._now()
         self._marks[phase] = (now - self._mark_ns) * 1e-3
         self._mark_ns = now
+        return now
 
     def end_tick(self) -> None:
         """Close the tick's statistics row (its phase times become ``last_phase_us``)."""

@@ -147,6 +147,8 @@ def test_state_fill_converts_at_the_edge_and_packs_to_a_valid_state() -> None:
     assert st["err"] == pytest.approx(math.dist((0.2, -0.1, 0.05), x), rel=1e-15)
     assert st["phase_us"] == d.clock.last_phase_us == d.clock.stats.phase_us[0].tolist()
     assert st["mode"] == "active" and st["saturated"] is True and st["rejected"] == 2 and st["targets"] == 5
-    d._fill_state(enc.msg, q, qd, None, None, None)  # a fault tick: no hand, no reference
+    assert 0.0 < st["t"] < 1.0  # read from the clock
+    d._fill_state(enc.msg, q, qd, None, None, None, 12.5)  # a fault tick: no hand, no reference; t given
     st = decode_state(enc.pack())
     assert st["xd_ref"] == [0.0, 0.0, 0.0] and st["x"] == x  # the last known hand stays
+    assert st["t"] == 12.5

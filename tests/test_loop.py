@@ -152,7 +152,7 @@ def test_last_phase_us_is_the_completed_tick_and_unmarked_phases_are_zero() -> N
     assert c.last_phase_us == [0.0] * 5
     c.wait()
     ft.now += 7_000
-    c.mark(0)
+    assert c.mark(0) == ft.now  # the clock reading it took
     ft.now += 3_000
     c.mark(4)
     assert c.last_phase_us == [0.0] * 5  # the tick is not finished yet
