@@ -285,6 +285,7 @@ class Daemon:
         self._q_hold = np.array(fb.q, dtype=float)
         self._q_ref = self._q_hold.copy()
         self._q_ref_l = self._q_ref.tolist()  # q_ref as floats (the array is written from it every tick)
+        self._q_ref_mv = memoryview(self._q_ref)
         self._ref_band = math.radians(self.cfg.loop.reference_band_deg)
         if not np.all(np.isfinite(self._q_hold)):
             raise StartupError(f"non-finite joint angles after enabling the boards: {fb.q}")
@@ -451,7 +452,7 @@ class Daemon:
         fault = self._check_feedback(fb, now, ql, qdl)
         xl = None
         if fault is None:
-            xl, Jl = self.kin.fk_jac_floats(q)
+            xl, Jl = self.kin.fk_jac_floats(ql)
             # (the sum is non-finite when a term is; only a finite overflow needs the terms one by one)
             if not math.isfinite(xl[0] + xl[1] + xl[2]) and not all(map(math.isfinite, xl)):
                 fault = "non-finite hand position"
@@ -522,8 +523,8 @@ class Daemon:
             if r > q_hi[i]:
                 r = q_hi[i]
             rl[i] = r
-        qr = self._q_ref
-        qr[0], qr[1], qr[2], qr[3] = rl  # item writes: cheaper than a slice assignment, cold or warm
+        qr = self._q_ref_mv  # item writes through a memoryview skip numpy's indexing machinery
+        qr[0], qr[1], qr[2], qr[3] = rl
 
     def _check_feedback(self, fb: Any, now: float, q: list[float] | None = None,
                         qdot: list[float] | None = None) -> str | None:

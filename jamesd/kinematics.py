@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import operator
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +109,8 @@ class ArmKinematics:
         self.q_max: np.ndarray = q_max
 
         self._qp = np.zeros(m.nq)  # the Pinocchio-ordered configuration, reused every call
+        self._qp_mv = memoryview(self._qp)
+        self._to_pin = operator.itemgetter(*np.argsort(self._iq).tolist())  # daemon-ordered q → Pinocchio order
         # A numpy view into the workspace's hand placement (data.oMf lives as long as the Data and is never
         # resized); indexing data.oMf per call costs more than the kinematics itself.
         self._x_view = self._data.oMf[self._fid].translation
@@ -150,14 +153,18 @@ class ArmKinematics:
         J6 = pin.computeFrameJacobian(self.model, self._data, self._qp, self._fid, pin.LOCAL_WORLD_ALIGNED)
         return self._x_view.copy(), J6.take(self._iq, axis=1)[:3]  # computeFrameJacobian updates oMf[hand]
 
-    def fk_jac_floats(self, q: np.ndarray) -> tuple[list[float], tuple[tuple[float, ...], ...]]:
+    def fk_jac_floats(self, q: np.ndarray | Sequence[float]) -> tuple[list[float], tuple[tuple[float, ...], ...]]:
         """:meth:`fk_jac` as Python floats, for callers that compute on floats (the daemon's tick).
 
-        Returns the hand position (m) as a list of 3 and the translational Jacobian (m/rad) as 3 rows of 4
-        (daemon column order), new objects from the same single Pinocchio pass. Two numpy calls fewer than
-        ``fk_jac`` plus ``.tolist()`` of both results; each numpy call costs µs when the tick runs cache-cold.
+        ``q`` (rad): an array [4] or a sequence of 4 Python floats. Returns the hand position (m) as a list of 3 and
+        the translational Jacobian (m/rad) as 3 rows of 4 (daemon column order), new objects from the same single
+        Pinocchio pass. Several numpy calls fewer than ``fk_jac`` plus ``.tolist()`` of both results; each costs
+        µs when the tick runs cache-cold.
         """
-        self._qp[self._iq] = q
+        if isinstance(q, np.ndarray):
+            q = q.tolist()
+        mv = self._qp_mv  # item writes through a memoryview skip numpy's indexing machinery
+        mv[0], mv[1], mv[2], mv[3] = self._to_pin(q)
         J6 = pin.computeFrameJacobian(self.model, self._data, self._qp, self._fid, pin.LOCAL_WORLD_ALIGNED)
         rows = J6.tolist()
         cols = self._daemon_cols  # picks the daemon's column order out of a Pinocchio-ordered row

@@ -209,6 +209,8 @@ class SafetyLayer:
         self.qd_max = math.radians(min(cfg.qd_max_deg_s, cfg.qd_limit_deg_s))
         self.margin = math.radians(cfg.limit_margin_deg)
         self.result = SafetyResult()
+        self._qdot = self.result.qdot
+        self._qdot_mv = memoryview(self._qdot)
         self._ramp = self.qd_max / self.margin if self.margin > 0.0 else math.inf
         self._lo = [0.0] * 4
         self._hi = [0.0] * 4
@@ -239,7 +241,8 @@ class SafetyLayer:
             if (a0 < q0 < b0 and a1 < q1 < b1 and a2 < q2 < b2 and a3 < q3 < b3
                     and -m < c0 < m and -m < c1 < m and -m < c2 < m and -m < c3 < m):
                 r = self.result
-                qd = r.qdot
+                # item writes through a memoryview skip numpy's indexing machinery (unless the array was replaced)
+                qd = self._qdot_mv if r.qdot is self._qdot else r.qdot
                 qd[0], qd[1], qd[2], qd[3] = c0, c1, c2, c3
                 r.qdot_list = [c0, c1, c2, c3]
                 r.saturated = False

@@ -113,7 +113,8 @@ def test_q_ref_advance_is_the_clipped_integration() -> None:
     d._ref_band = math.radians(d.cfg.loop.reference_band_deg)
     rng = np.random.default_rng(6)
     ref = rng.uniform(q_min, q_max)
-    d._q_ref, d._q_ref_l = ref.copy(), ref.tolist()
+    d._q_ref, d._q_ref_l = ref.copy(), ref.tolist()  # as activate() sets them up
+    d._q_ref_mv = memoryview(d._q_ref)
     for _ in range(2000):
         q = np.clip(ref + rng.normal(0.0, 0.01, 4), q_min - 0.02, q_max + 0.02)
         qdot = rng.normal(0.0, 0.4, 4)

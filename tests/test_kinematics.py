@@ -78,6 +78,7 @@ def test_fk_jac_floats_is_fk_jac_as_python_floats(kin: ArmKinematics) -> None:
         xl, Jl = kin.fk_jac_floats(q)
         assert all(type(v) is float for v in xl) and all(type(v) is float for row in Jl for v in row)
         assert xl == x.tolist() and [list(r) for r in Jl] == J.tolist()  # exactly, columns in the daemon's order
+        assert kin.fk_jac_floats(q.tolist()) == (xl, Jl)  # a list of floats in, the same result
     assert first == kin.fk_jac_floats(qs[0])  # new objects: a later call did not change the first result
     xl, Jl = kin.fk_jac_floats(np.array([0.1, math.nan, 0.2, 0.3]))
     assert any(math.isnan(v) for v in xl) and any(math.isnan(v) for row in Jl for v in row)

@@ -59,6 +59,7 @@ class ReferencePlanner:
         self._mu0: Mu0 = net.mu0()
         self._mu0_eval = self._mu0.evaluate  # μ_0 of the state in the network's input buffer, (u_x, u_y, u_z)
         self._xi = self._mu0.xi[:NX]  # the network's input buffer (ξ), written in place
+        self._xi_mv = memoryview(self._xi)  # item writes through a memoryview skip numpy's indexing machinery
         if not (np.array_equal(POS, (0, 2, 4)) and np.array_equal(VEL, (1, 3, 5))):
             raise ValueError(f"ξ order must be [dx, dvx, dy, dvy, dz, dvz] (POS {POS}, VEL {VEL})")
         self._in_scale = tuple(float(v) for v in net.in_scale)  # the trained box ±in_scale of ξ (m, m/s)
@@ -168,11 +169,11 @@ class ReferencePlanner:
             s0, s1, s2, s3, s4, s5 = self._in_scale
             # ξ = [dx, dvx, dy, dvy, dz, dvz]; outside the trained box (|ξ_j| / in_scale_j > 1, NaN compares False
             # as in numpy) it is clipped to the box
-            xi = self._xi
+            xi = self._xi_mv
             if (abs(p0) / s0 > 1.0 or abs(v0) / s1 > 1.0 or abs(p1) / s2 > 1.0 or abs(v1) / s3 > 1.0
                     or abs(p2) / s4 > 1.0 or abs(v2) / s5 > 1.0):
                 xi[0], xi[1], xi[2], xi[3], xi[4], xi[5] = self._clip_to_box([p0, -v0, p1, -v1, p2, -v2])
-            else:  # (numpy item writes: cheaper than a slice assignment, cold or warm)
+            else:
                 xi[0], xi[1], xi[2], xi[3], xi[4], xi[5] = p0, -v0, p1, -v1, p2, -v2
             u0, u1, u2 = self._mu0_eval()
             cap = self._vcap  # speed cap: never accelerate beyond the trained velocity range
