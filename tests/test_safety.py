@@ -305,3 +305,9 @@ def test_apply_floats_fast_path_equals_the_full_rules_at_its_edges(monkeypatch, 
         assert (res.saturated, res.scale, res.limited, res.fault) == (want.saturated, want.scale, want.limited,
                                                                       want.fault)
     assert 1000 < fast < 5000  # both the fast and the full path ran
+
+
+def test_apply_floats_writes_a_replaced_result_array(layer):
+    layer.result.qdot = np.full(4, 9.0)  # a caller swapped the buffer: the fast path must write the new one
+    res = layer.apply_floats(Q_MID.tolist(), [0.1, -0.1, 0.0, 0.2], DT)
+    assert res.qdot.tolist() == [0.1, -0.1, 0.0, 0.2] == res.qdot_list
