@@ -611,7 +611,7 @@ class Daemon:
         ``x`` the hand (m, list) when known, ``x_ref``/``xd_ref`` the reference (m, m/s) when planned, ``t`` the
         loop time now (s; read from the clock when not given).
 
-        Per-tick code: scalar unpacking and in-place slice writes (a list comprehension costs ~3x more here).
+        Per-tick code: scalar unpacking and list displays (a list comprehension costs ~3x more here).
         """
         clock = self.clock
         zt = self.zio.target
@@ -621,13 +621,13 @@ class Daemon:
         msg["held"] = self._held
         deg = _DEG
         a, b, c, d = q
-        msg["q"][:] = a * deg, b * deg, c * deg, d * deg
+        msg["q"] = [a * deg, b * deg, c * deg, d * deg]  # (a list display is cheaper than an in-place update)
         a, b, c, d = qd
-        msg["qd"][:] = a * deg, b * deg, c * deg, d * deg
+        msg["qd"] = [a * deg, b * deg, c * deg, d * deg]
         a, b, c, d = self._qd_cmd_l
-        msg["qd_cmd"][:] = a * deg, b * deg, c * deg, d * deg
+        msg["qd_cmd"] = [a * deg, b * deg, c * deg, d * deg]
         if x is not None:
-            msg["x"][:] = x
+            msg["x"] = x  # this tick's own list
         if x_ref is not None:
             msg["x_ref"][:] = x_ref
         msg["xd_ref"][:] = (0.0, 0.0, 0.0) if xd_ref is None else xd_ref
@@ -639,7 +639,7 @@ class Daemon:
             msg["target_seq"] = zt.seq
         msg["late_us"] = clock.late_ns * 1e-3
         st = clock.stats
-        msg["phase_us"][:] = clock.last_phase_us  # the previous tick's (this one is not finished)
+        msg["phase_us"] = clock.last_phase_us  # the previous tick's (this one is not finished; never modified)
         msg["overruns"] = st.overruns
         msg["skipped"] = st.skipped
         msg["rejected"] = zt.rejected

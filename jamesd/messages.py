@@ -207,8 +207,8 @@ def _plain(obj: Any) -> Any:
 class StateEncoder:
     """Builds state messages with one reused dict and msgpack Packer (the daemon's per-tick publisher side).
 
-    Fill the fields by assigning into ``msg`` (lists are preallocated and should be updated in place with
-    slice assignment), then :meth:`pack`. The packer checks exact types (``strict_types``, ~20 % faster per
+    Fill the fields by assigning into ``msg`` (the lists are preallocated; update them in place or assign new
+    lists of the same length), then :meth:`pack`. The packer checks exact types (``strict_types``, ~20 % faster per
     message) and hands anything else to :func:`_plain`, so the bytes are those of a plain packer either way.
     """
 
