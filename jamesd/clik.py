@@ -241,12 +241,17 @@ class CLIK:
         self._z0 = self._z1 = self._z2 = 0.0  # ∫e dt (m·s)
         self.last_k2 = 0.0
         self.last_sigma_min = 0.0
-        self.last_error_norm = 0.0
+        self._err2 = 0.0  # |e|² of the last step (m²); last_error_norm is its square root, taken when read
         self.last_fixed = 0  # bit mask of the joints held at their velocity bound in the last step
 
     def reset(self) -> None:
         """Forget the integral (e.g. when the reference is re-synchronised to the hand)."""
         self._z0 = self._z1 = self._z2 = 0.0
+
+    @property
+    def last_error_norm(self) -> float:
+        """|x* − x| of the last step (m)."""
+        return math.sqrt(self._err2)
 
     @property
     def integral(self) -> np.ndarray:
@@ -349,8 +354,7 @@ class CLIK:
         self.last_k2 = k2
         self.last_sigma_min = smin
         self.last_fixed = fixed
-        err2 = e0 * e0 + e1 * e1 + e2 * e2
-        self.last_error_norm = math.sqrt(err2)
+        err2 = self._err2 = e0 * e0 + e1 * e1 + e2 * e2
         if not saturated and 0.0 < dt < math.inf and err2 < self._zone2:  # NaN fails the comparisons
             lim = self._ilim
             nlim = -lim

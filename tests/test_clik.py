@@ -111,6 +111,7 @@ def test_step_is_eqs_6_7_10_tick_after_tick_and_step_floats_is_the_same(cfg):
         got = clik.step(x_ref, xd_ref, x, J, q, dt, saturated).copy()
         floats = twin.step_floats(x_ref.tolist(), xd_ref.tolist(), x.tolist(), J.tolist(), q.tolist(), dt, saturated)
         assert floats == tuple(got.tolist()) and not twin._qdot.any()  # same numbers; step's buffer untouched
+        assert clik.last_error_norm == pytest.approx(float(np.linalg.norm(e)), rel=1e-12)
         if s > 1e-3:  # away from singularities the matrix formulas are accurate enough to compare at 1e-12
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * (1.0 + np.abs(want).max()))
             assert clik.last_k2 == pytest.approx(k2, abs=1e-12)
