@@ -635,7 +635,8 @@ class Daemon:
             p = zt.p_floats
             msg["target"] = list(p)
             if x is not None:
-                msg["err"] = math.dist(p, x)
+                d0, d1, d2 = p[0] - x[0], p[1] - x[1], p[2] - x[2]
+                msg["err"] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             msg["target_seq"] = zt.seq
         msg["late_us"] = clock.late_ns * 1e-3
         st = clock.stats
