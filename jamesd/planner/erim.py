@@ -97,7 +97,7 @@ class Chain:
     exp), and the biases, the factors 2 and the affine map from σ to tanh are folded into augmented weight
     matrices, so a stage's forward pass is product, σ, product, σ, dynamics; the backward recursion is four calls
     per stage (see :meth:`loss_grad`). ``dtype=float32`` runs the chain in single precision (parameters, optimiser
-    and gradients stay float64): ~1.3× faster here.
+    and gradients stay float64): ~1.15× faster here (3.5 vs 4.0 ms per step).
 
     Per-stage rows of ``R[i]`` (stage i's forward values, B columns):
     ``[s2_i (3) | 1 | ξ_i (6) | s1_i (ν) | 1]`` with s1 = σ(2 a1) = (1 + h)/2 of the hidden layer
@@ -323,7 +323,7 @@ class TrainConfig:
             policy; they differ in how the approximation error is spread over states (relative favours the states
             near the target, whose cost is small).
         precision: ``float64`` or ``float32``: arithmetic of the unrolled chain (parameters, optimiser state and
-            gradient accumulation are float64 either way; float32 is ~1.3× faster here).
+            gradient accumulation are float64 either way; float32 is ~1.15× faster here).
         workers: training processes (parameter averaging between them).
         sync_every: worker steps between parameter averagings.
         checkpoint_every_s: wall-clock interval of periodic checkpoint saves (s).
