@@ -34,7 +34,8 @@ rows err on the high side and the unstarred ones carry no instrumentation.
 By default the run uses the daemon's real-time setup (``loop.realtime``: SCHED_FIFO, mlockall, gc.freeze), as
 the daemon does after start-up; ``--no-rt`` measures without it.
 
-Goal: total ≤ 150 µs median and ≤ 1 ms p99.9 on the 2-core VM.
+Goal: ≤ 150 µs median and ≤ 1 ms p99.9 on the 2-core VM; the verdict is printed for the whole tick and for the
+daemon's own compute without the bus calls (on the ``virtual`` bus those are python-can's copies and queues).
 """
 
 from __future__ import annotations
@@ -114,10 +115,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"* from the second run, with timing wrappers around kinematics, planner and every bus recv/send "
           f"({info['timer_overhead_us']:.2f} µs per wrapped call, included)")
     tot = res["total"]
-    ok = tot["median"] <= GOAL_MEDIAN_US and tot["p99.9"] <= GOAL_P999_US
-    print(f"goal (total median ≤ {GOAL_MEDIAN_US:g} µs, p99.9 ≤ {GOAL_P999_US:g} µs): "
-          f"{'met' if ok else 'NOT met'}; planner steps {info['planner_steps']}, saturated ticks "
-          f"{info['saturated_ticks']}, overruns {info['overruns']}")
+    own = res["total without bus I/O"]
+
+    def verdict(r: dict[str, float]) -> str:
+        return "met" if r["median"] <= GOAL_MEDIAN_US and r["p99.9"] <= GOAL_P999_US else "NOT met"
+
+    print(f"goal (median ≤ {GOAL_MEDIAN_US:g} µs, p99.9 ≤ {GOAL_P999_US:g} µs): whole tick including python-can's "
+          f"bus calls {verdict(tot)} ({tot['median']:.0f} / {tot['p99.9']:.0f} µs); the daemon's own compute "
+          f"without them {verdict(own)} ({own['median']:.0f} / {own['p99.9']:.0f} µs)")
+    print(f"planner steps {info['planner_steps']}, saturated ticks {info['saturated_ticks']}, "
+          f"overruns {info['overruns']}")
     print(machine_line(machine))
     path = write_json("tick", {"ticks": args.ticks, "period_ms": args.period_ms, "firmware": args.firmware,
                                "realtime": not args.no_rt,
