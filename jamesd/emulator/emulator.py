@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import can
+import mujoco
 
 from jamesd.can.frame import Frame
 from jamesd.config import Config, RobotConfig
@@ -128,8 +129,9 @@ class Emulator:
             for idx, jc in enumerate(robot.joints):
                 if jc.board == addr:
                     j[jc.channel] = idx
-            self._wiring.append([board, j[0], j[1], *terms[j[0]], *terms[j[1]]])
-        self._drive_pwm = [0] * (nj + 1)  # per joint (+ the spare): the boards' PWM of this cycle, counts
+            # then the board's outputs as last applied to the arm (PWM counts, bridge on): None = not yet
+            self._wiring.append([board, j[0], j[1], *terms[j[0]], *terms[j[1]], [None, None], [None, None]])
+        self._drive_pwm = [0] * (nj + 1)  # per joint (+ the spare): the boards' PWM as applied, counts
         self._drive_on = [False] * (nj + 1)  # per joint (+ the spare): H-bridge on
         ticks = [*self.arm.encoder_ticks(), 0]
         for board, j0, j1, *_ in self._wiring:
@@ -224,14 +226,17 @@ class Emulator:
         """Run ``n`` 1 ms cycles back to back: fault events -> encoders -> each board's firmware cycle (its frames
         out) -> PWM to the motors -> delayed frames -> 1 ms of physics.
 
-        The emulator's hot loop: what does not change between cycles is looked up once per call.
+        The emulator's hot loop: what does not change between cycles is looked up once per call. The arm's drives
+        are set here only, and only when a board's outputs changed (holding, they rarely do).
         """
         arm = self.arm
         q = arm.qpos_view
         floor = math.floor
         set_drives = arm.set_drives
-        step = arm.step
+        mj_step = mujoco.mj_step  # ArmPhysics.step without its Python frame
+        mjm, mjd = arm.model, arm.data
         events = self._events
+        delayed = self._delayed
         wiring = self._wiring
         drive_pwm = self._drive_pwm
         drive_on = self._drive_on
@@ -241,7 +246,8 @@ class Emulator:
             while events and events[0][0] <= ms:
                 events.popleft()[1]()
             currents = None
-            for board, j0, j1, adr0, k0, b0, adr1, k1, b1 in wiring:
+            changed = False
+            for board, j0, j1, adr0, k0, b0, adr1, k1, b1, last_pwm, last_on in wiring:
                 if board.mask & 0x08 and board.counter == 3:
                     if currents is None:
                         currents = arm.motor_currents_ma()
@@ -250,12 +256,15 @@ class Emulator:
                     ax0.current = currents[j0]
                     ax1.current = currents[j1]
                 # the two encoders, as ArmPhysics.encoder_ticks() reads them (see the wiring in __init__)
-                pwm, frames = board.tick_1ms((floor(k0 * q[adr0] + b0), floor(k1 * q[adr1] + b1)))
+                frames = board.cycle(floor(k0 * q[adr0] + b0), floor(k1 * q[adr1] + b1))
+                pwm = board.pwm
                 bridge = board.bridge
-                drive_pwm[j0] = pwm[0]
-                drive_pwm[j1] = pwm[1]
-                drive_on[j0] = bridge[0]
-                drive_on[j1] = bridge[1]
+                if pwm != last_pwm or bridge != last_on:
+                    last_pwm[:] = pwm
+                    last_on[:] = bridge
+                    drive_pwm[j0], drive_pwm[j1] = pwm
+                    drive_on[j0], drive_on[j1] = bridge
+                    changed = True
                 if frames:
                     if board.address in self._silent:
                         stats.silenced += len(frames)
@@ -263,12 +272,13 @@ class Emulator:
                         send = self._send
                         for ident, data in frames:
                             send(ident, data)
-            set_drives(drive_pwm, drive_on)
-            if self._delayed:
+            if changed:
+                set_drives(drive_pwm, drive_on)
+            if delayed:
                 self._release_delayed(ms)
-            step()
+            mj_step(mjm, mjd)
             self._ms = ms + 1
-            stats.cycles += 1
+        stats.cycles += n
 
     def _send(self, ident: int, data: bytes) -> None:
         if self._faulty_tx:

@@ -455,6 +455,11 @@ class BoardFirmware:
         same list object every cycle, also ``self.pwm``) and the frames sent this cycle. ``self.bridge`` tells
         whether each H-bridge output stage is on (off = open winding).
         """
+        return self.pwm, self.cycle(encoder_ticks[0], encoder_ticks[1])
+
+    def cycle(self, ticks0: int, ticks1: int) -> list[Frame]:
+        """:meth:`tick_1ms` as the emulator calls it every ms: the two encoder readings (ticks) as arguments, the
+        frames sent this cycle returned, the outputs left in ``self.pwm`` and ``self.bridge`` (no tuples made)."""
         self._out = out = []
         rx = self.rx
         while rx:
@@ -462,13 +467,13 @@ class BoardFirmware:
             if not self._execute(ident, data):
                 break  # an unknown command code returns from can_interface(): the rest waits a cycle
         a0, a1 = self.axes
-        self._axis_cycle(a0, encoder_ticks[0], 0)
-        self._axis_cycle(a1, encoder_ticks[1], 1)
+        self._axis_cycle(a0, ticks0, 0)
+        self._axis_cycle(a1, ticks1, 1)
         if self.mask:
             self._broadcast(out)
         c = self.counter + 1
         self.counter = c if c < SYNCHRO_STEPS else 0
-        return self.pwm, out
+        return out
 
     def raise_fault(self, axis: int, bits: int) -> None:
         """Assert hardware fault bits on an axis (fault injection). Over-current also trips the axis off."""
