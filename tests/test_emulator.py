@@ -168,6 +168,51 @@ def test_skipped_physics_features_change_nothing(monkeypatch: pytest.MonkeyPatch
     assert math.degrees(fast.q_rad()[3]) == pytest.approx(stop, abs=3.0)  # it reached the stop
 
 
+def test_the_motors_get_every_ms_what_the_boards_output() -> None:
+    """The emulator applies a board's PWM and H-bridge state only when they change: after every millisecond each
+    motor's duty (ctrl) and back-EMF (bridge closed) are what its board channel outputs, through power-up (bridge
+    off), enabling, holding, a move, a disabled and re-enabled pad and an idle controller."""
+    p = Pc()
+    try:
+        arm = p.emu.arm
+        ctrl = arm.data.ctrl
+        bemf = arm.model.actuator_biasprm[:, 2]
+
+        def check_ms(seconds: float) -> int:
+            changes = 0
+            last = None
+            for _ in range(round(seconds * 1000)):
+                p.run(0.001)
+                out = []
+                for i, j in enumerate(ROBOT.joints):
+                    board = p.emu.board(j.board)
+                    on, pwm = board.bridge[j.channel], board.pwm[j.channel]
+                    assert ctrl[i] == (pwm / 1333 if on else 0.0)
+                    assert bemf[i] == (-arm._bemf[i] if on else 0.0)
+                    out.append((on, pwm))
+                changes += last is not None and out != last
+                last = out
+            return changes
+
+        assert check_ms(0.005) == 0 and not any(ctrl)  # powered up: bridges off, no duty
+        p.configure(mask=0)
+        assert check_ms(0.05) > 0
+        j = ROBOT.joints[2]
+        p.send(j.board, "POSITION_MOVE", j.channel, struct.pack("<ih", round(j.ticks(-20.0)), 3000))
+        assert check_ms(0.1) > 10
+        p.send(j.board, "DISABLE_PWM_PAD", j.channel)
+        check_ms(0.02)
+        assert ctrl[2] == 0.0 and bemf[2] == 0.0
+        p.send(j.board, "ENABLE_PWM_PAD", j.channel)
+        check_ms(0.02)
+        assert bemf[2] != 0.0
+        p.send(j.board, "CONTROLLER_IDLE", j.channel)
+        check_ms(0.02)
+        assert ctrl[2] == 0.0 and bemf[2] != 0.0  # idle: no duty, the winding stays closed
+    finally:
+        p.close()
+
+
 def test_sent_frames_arrive_as_plain_independent_messages() -> None:
     """The emulator sends jamesd.can.frame.Frame (cheap to copy); each receiver gets a plain can.Message with its
     own data buffer, as python-can's own frames arrive."""
