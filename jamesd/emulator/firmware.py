@@ -2,8 +2,9 @@
 
 One :class:`BoardFirmware` is one 2-axis board (James: boards 11 and 12). It is pure: no clock and no bus. The
 composed emulator (:mod:`jamesd.emulator.emulator`) feeds it frames with :meth:`BoardFirmware.receive` and runs
-:meth:`BoardFirmware.tick_1ms` once per simulated millisecond; frames the board transmits come back as
-``(arbitration_id, data)`` tuples. :meth:`BoardFirmware.handle_frame` executes one frame at once (unit tests).
+:meth:`BoardFirmware.cycle` (:meth:`BoardFirmware.tick_1ms` without its tuples) once per simulated millisecond;
+frames the board transmits come back as ``(arbitration_id, data)`` tuples. :meth:`BoardFirmware.handle_frame`
+executes one frame at once (unit tests).
 
 The semantics follow the boards' own firmware, not jamesd's codec (facts §2-§4, S2 controller2Dc for G1, S6
 MC4 for G2):
