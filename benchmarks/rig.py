@@ -212,20 +212,7 @@ class SimulatedRun:
 
     def _timed(self, fn: Callable[..., Any], out: list[int]) -> Callable[..., Any]:
         """``fn`` wrapped to add its call time to ``out[tick]`` (ns); see :func:`timer_overhead_ns` for its cost."""
-        clock = time.perf_counter_ns
-        stats = self.stats
-        cap = len(out)
-
-        def timed(*args: Any, **kwargs: Any) -> Any:
-            t0 = clock()
-            r = fn(*args, **kwargs)
-            t1 = clock()
-            i = stats.count
-            if i < cap:
-                out[i] += t1 - t0
-            return r
-
-        return timed
+        return timing_wrapper(fn, out, self.stats)
 
     def _drain_sniffer(self) -> None:
         while self._sniffer is not None and self._sniffer.recv(0.0) is not None:
@@ -276,25 +263,31 @@ class SimulatedRun:
         return out
 
 
-def timer_overhead_ns(calls: int = 20000) -> float:
-    """Median extra cost (ns) of one call through :meth:`SimulatedRun._timed`'s wrapper, on a no-op function."""
+def timing_wrapper(fn: Callable[..., Any], out: list[int], stats: Any) -> Callable[..., Any]:
+    """``fn`` wrapped to add its call time (ns) to ``out[stats.count]`` while that index is within ``out``."""
     clock = time.perf_counter_ns
-    stats = SimpleNamespace(count=0)  # the wrapper's work, exactly: a clock pair, an attribute read, a list add
-    acc = [0]
-    cap = len(acc)
+    cap = len(out)
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        t0 = clock()
+        r = fn(*args, **kwargs)
+        t1 = clock()
+        i = stats.count
+        if i < cap:
+            out[i] += t1 - t0
+        return r
+
+    return timed
+
+
+def timer_overhead_ns(calls: int = 20000) -> float:
+    """Median extra cost (ns) of one call through :func:`timing_wrapper`, on a no-op function."""
+    clock = time.perf_counter_ns
 
     def noop(*args: Any) -> None:
         return None
 
-    def timed(*args: Any, **kwargs: Any) -> Any:
-        t0 = clock()
-        r = noop(*args, **kwargs)
-        t1 = clock()
-        i = stats.count
-        if i < cap:
-            acc[i] += t1 - t0
-        return r
-
+    timed = timing_wrapper(noop, [0], SimpleNamespace(count=0))
     per = []
     for _ in range(15):
         t0 = clock()
