@@ -168,6 +168,38 @@ def test_skipped_physics_features_change_nothing(monkeypatch: pytest.MonkeyPatch
     assert math.degrees(fast.q_rad()[3]) == pytest.approx(stop, abs=3.0)  # it reached the stop
 
 
+def test_mujoco_profiler_is_off_and_changes_nothing() -> None:
+    """The arm turns MuJoCo's built-in profiler off (a step is counted but not timed); switched back on, the
+    timers measure again; and the same drives give bit-identical physics with it on or off."""
+    import mujoco
+
+    from jamesd.emulator.arm import ArmOptions, set_mujoco_profiler
+
+    quiet = ArmPhysics(ROBOT)
+    step_timer = quiet.data.timer[int(mujoco.mjtTimer.mjTIMER_STEP)]
+    quiet.step()
+    assert step_timer.number == 1 and step_timer.duration == 0.0
+    try:
+        timed = ArmPhysics(ROBOT, options=ArmOptions(profile=True))
+        timed.step()
+        assert timed.data.timer[int(mujoco.mjtTimer.mjTIMER_STEP)].number == 1
+        assert timed.data.timer[int(mujoco.mjtTimer.mjTIMER_STEP)].duration > 0.0
+        quiet = ArmPhysics(ROBOT)
+        timed.reset(ROBOT.start_q_deg)
+        nj = len(ROBOT.joints)
+        for k in range(400):
+            pwm = [(300 * (k // 100 + 1) * (-1) ** i) for i in range(nj)]
+            for arm, on in ((timed, True), (quiet, False)):
+                set_mujoco_profiler(on)
+                arm.set_drives(pwm, [True] * nj)
+                arm.step()
+            assert quiet.data.qpos.tobytes() == timed.data.qpos.tobytes()
+        assert timed.data.timer[int(mujoco.mjtTimer.mjTIMER_STEP)].duration > 0.0
+        assert quiet.data.timer[int(mujoco.mjtTimer.mjTIMER_STEP)].duration == 0.0
+    finally:
+        set_mujoco_profiler(False)
+
+
 def test_the_motors_get_every_ms_what_the_boards_output() -> None:
     """The emulator applies a board's PWM and H-bridge state only when they change: after every millisecond each
     motor's duty (ctrl) and back-EMF (bridge closed) are what its board channel outputs, through power-up (bridge

@@ -25,6 +25,8 @@ side (the rotor), which is where a motor encoder measures.
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
@@ -36,6 +38,8 @@ import numpy as np
 
 from jamesd.config import JointConfig, RobotConfig
 from jamesd.model import URDF_PATH
+
+log = logging.getLogger(__name__)
 
 PWM_MODULUS = 1333  # counts = 100 % duty (facts §3)
 # impedance of the dry-friction constraints: MuJoCo's default (0.9, 0.95) lets a loaded joint creep several
@@ -126,6 +130,8 @@ class ArmOptions:
         tendon_hz: natural frequency of each link on its tendon at the start posture (Hz) -> stiffness.
         tendon_damping_ratio: damping ratio of that mode -> tendon damping.
         constraint_timeconst_s: time constant of the mimic equalities and the hard stops (s, >= 2 steps).
+        profile: keep MuJoCo's built-in profiler (``mjData.timer``) on; off by default, see
+            :func:`set_mujoco_profiler` (it is a process-wide switch).
     """
 
     timestep_s: float = 0.001
@@ -134,6 +140,42 @@ class ArmOptions:
     tendon_hz: float = 8.0
     tendon_damping_ratio: float = 0.1
     constraint_timeconst_s: float = 0.004
+    profile: bool = False
+
+
+_timer_callback: ctypes.c_void_p | None = None  # libmujoco's mjcb_time global, found on first use
+_bindings_timer: int | None = None  # the timer callback the Python bindings installed at import
+
+
+def _mjcb_time() -> ctypes.c_void_p | None:
+    """libmujoco's ``mjcb_time`` global (the profiler's timer callback), or None where it cannot be reached."""
+    global _timer_callback, _bindings_timer
+    if _timer_callback is None:
+        pkg = Path(mujoco.__file__).parent
+        libs = sorted(pkg.glob("libmujoco.so*")) + sorted(pkg.glob("libmujoco*.dylib")) + sorted(pkg.glob("mujoco.dll"))
+        try:
+            # the library the bindings loaded: dlopen of the same file returns the same handle, the same global
+            _timer_callback = ctypes.c_void_p.in_dll(ctypes.CDLL(str(libs[0])), "mjcb_time")
+        except (IndexError, OSError, ValueError) as exc:
+            log.debug("MuJoCo's timer callback is out of reach (%s); its profiler stays as the bindings set it", exc)
+            return None
+        _bindings_timer = _timer_callback.value
+    return _timer_callback
+
+
+def set_mujoco_profiler(enabled: bool) -> bool:
+    """Switch MuJoCo's built-in profiler (the per-stage timers in ``mjData.timer``) on or off, for the whole process.
+
+    MuJoCo times its pipeline only while a timer callback (``mjcb_time``) is installed; the Python bindings install
+    one at import, so every ``mj_step`` reads the clock about 30 times: 0.9 µs of the arm's 7.5 µs step on the
+    development VM, the same physics either way. The emulator reads no timer and turns the profiler off (unless
+    ``ArmOptions.profile``); ``enabled=True`` puts the bindings' callback back. Returns whether it is on now.
+    """
+    cb = _mjcb_time()
+    if cb is None:
+        return True
+    cb.value = _bindings_timer if enabled else None
+    return cb.value is not None
 
 
 def urdf_mimics(path: str | Path) -> list[tuple[str, str, float, float]]:
@@ -237,6 +279,7 @@ class ArmPhysics:
         self.model = spec.compile()
         m = self.model
         skip_unused_features(m)
+        set_mujoco_profiler(self.options.profile)
         self.data = mujoco.MjData(m)
         names = [j.name for j in self.joints]
         self._jid = [self._joint_id(n) for n in names]
