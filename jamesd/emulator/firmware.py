@@ -509,14 +509,15 @@ class BoardFirmware:
         out = P + D + I + ko; anti-windup against TLIM, integral clamped to ±ILIM, output to ±TLIM.
         """
         pos = ticks + a.enc_offset
-        # the Int32 counter wraps; the first test uses CPython's fast single-digit int compare (|x| < 2**30)
-        if not -0x3FFF_FFFF <= pos <= 0x3FFF_FFFF and not -0x8000_0000 <= pos <= 0x7FFF_FFFF:
+        # the Int32 counter wraps; the first test uses CPython's fast single-digit int compare (|x| < 2**30). The
+        # range tests are written `x > hi or x < lo`: one instruction fewer than a chained compare (no SWAP/COPY)
+        if (pos > 0x3FFF_FFFF or pos < -0x3FFF_FFFF) and not -0x8000_0000 <= pos <= 0x7FFF_FFFF:
             pos = ((pos + 0x8000_0000) & 0xFFFF_FFFF) - 0x8000_0000
         speed = pos - a.position
-        if not -32768 <= speed <= 32767:
+        if speed > 32767 or speed < -32768:
             speed = _wrap16(speed)
         accel = speed - a.speed
-        if not -32768 <= accel <= 32767:
+        if accel > 32767 or accel < -32768:
             accel = _wrap16(accel)
         a.position = pos
         a.speed = speed
