@@ -330,3 +330,78 @@ def test_rh_states_follow_the_closed_loop_of_mu0() -> None:
         for _ in range(stop[s]):
             x = step(x, net.mu(0, x), p.dt)
         np.testing.assert_allclose(got[s], x[0], atol=1e-12)
+
+
+def test_sobol_sampling_stratifies_every_batch_over_the_box() -> None:
+    cfg = erim.TrainConfig(batch=64, sampling="sobol")
+    xi, w = erim.draw_states(np.random.default_rng(0), 5, cfg, PAPER)
+    assert xi.shape == (5, 64, 6) and w is None
+    u = (xi / PAPER.in_scale + 1.0) / 2.0  # back to the unit cube
+    assert u.min() >= 0.0 and u.max() < 1.0
+    # a scrambled Sobol' set of 2^m points has exactly one point in each of the 2^m strata of every coordinate
+    # (independent uniform draws almost never do)
+    for b in range(5):
+        for j in range(6):
+            np.testing.assert_array_equal(np.sort(np.floor(64 * u[b, :, j])), np.arange(64))
+    assert not np.array_equal(xi[0], xi[1])  # an independent scrambling per batch
+    iid = erim.draw_states(np.random.default_rng(0), 5, erim.TrainConfig(batch=64), PAPER)[0]
+    u_iid = (iid / PAPER.in_scale + 1.0) / 2.0
+    assert any(len(np.unique(np.floor(64 * u_iid[b, :, j]))) < 64 for b in range(5) for j in range(6))
+    with pytest.raises(ValueError, match="power-of-two"):
+        erim.TrainConfig(batch=50, sampling="sobol")
+    with pytest.raises(ValueError, match="sampling"):
+        erim.TrainConfig(sampling="halton")
+
+
+def test_sobol_batches_estimate_the_same_gradient_with_less_variance() -> None:
+    p = PAPER.replace(name="small", N=10, nu=8)
+    theta = erim.init_params(p.N, p.nu, np.random.default_rng(3))
+    chain = erim.Chain(p, 256)
+    grad = np.zeros_like(theta)
+    grads = {}
+    for sampling in ("uniform", "sobol"):
+        xi, _ = erim.draw_states(np.random.default_rng(11), 40, erim.TrainConfig(batch=256, sampling=sampling), p)
+        g = np.empty((40, theta.size))
+        for j in range(40):
+            chain.loss_grad(theta, xi[j], grad)
+            g[j] = grad
+        grads[sampling] = g
+    var_iid = grads["uniform"].var(axis=0, ddof=1).sum()
+    var_sobol = grads["sobol"].var(axis=0, ddof=1).sum()
+    assert var_sobol < 0.5 * var_iid, (var_sobol, var_iid)
+    # the same expected gradient: the two means differ by no more than the iid estimate's own spread
+    diff = grads["sobol"].mean(axis=0) - grads["uniform"].mean(axis=0)
+    assert float(diff @ diff) < 4.0 * (var_iid + var_sobol) / 40
+
+
+def test_frozen_stages_stay_fixed_and_the_others_train() -> None:
+    p = PAPER.replace(name="small", N=10, nu=8)
+    start = erim.train(p, erim.TrainConfig(samples=4000, batch=20, lr=3e-3, lr_final=1e-3, workers=1, seed=3)).theta
+    cfg = erim.TrainConfig(samples=8000, batch=32, lr=3e-3, lr_final=1e-3, workers=1, seed=4, freeze_stages=2,
+                           sampling="sobol")
+    out = erim.train(p, cfg, init=start).theta
+    for before, after in zip(erim.unpack(start, p.N, p.nu), erim.unpack(out, p.N, p.nu), strict=True):
+        np.testing.assert_array_equal(after[:2], before[:2])  # μ_0 and μ_1 exactly as they were
+        assert np.abs(after[2:] - before[2:]).max() > 1e-4
+    assert erim.heldout_cost(out, p, n=500) < erim.heldout_cost(start, p, n=500)
+    with pytest.raises(ValueError, match="nothing to train"):
+        erim.train(p, erim.TrainConfig(samples=100, batch=20, workers=1, freeze_stages=10), init=start)
+    with pytest.raises(ValueError, match="freeze_stages"):
+        erim.TrainConfig(freeze_stages=-1)
+
+
+def test_jamesd_train_sobol_and_frozen_stages_from_the_command_line(tmp_path: Path) -> None:
+    first, second = tmp_path / "a.npz", tmp_path / "b.npz"
+    base = ["--preset", "paper", "--set", "N=8", "--set", "nu=6", "--workers", "1", "--seed", "2", "--no-certify",
+            "--quiet"]
+    assert train_cli.main([*base, "--batch", "20", "--samples", "6000", "--lr", "3e-3", "--out", str(first)]) == 0
+    assert train_cli.main([*base, "--batch", "64", "--samples", "6400", "--lr", "1e-3", "--sampling", "sobol",
+                           "--freeze-stages", "1", "--init", str(first), "--out", str(second)]) == 0
+    a, b = network.load(first), network.load(second)
+    assert b.meta["train"]["sampling"] == "sobol" and b.meta["train"]["freeze_stages"] == 1
+    np.testing.assert_array_equal(b.K[0], a.K[0])
+    np.testing.assert_array_equal(b.C[0], a.C[0])
+    assert b.meta["final_cost"]["heldout_mean"] < a.meta["final_cost"]["heldout_mean"]
+    ident = erim._identity(PAPER, erim.TrainConfig())
+    assert "sampling" not in ident and "freeze_stages" not in ident  # older checkpoints stay resumable
+    assert "sampling" in erim._identity(PAPER, erim.TrainConfig(batch=64, sampling="sobol"))

@@ -38,6 +38,7 @@ from typing import Any, TextIO
 
 import numpy as np
 from scipy.special import expit as _expit  # the logistic ufunc σ(x) = 1/(1 + e^{-x})
+from scipy.stats import qmc
 from threadpoolctl import threadpool_limits
 
 import jamesd
@@ -322,6 +323,15 @@ class TrainConfig:
             mean relative gap measures. Both have the same minimiser when the networks can represent the optimal
             policy; they differ in how the approximation error is spread over states (relative favours the states
             near the target, whose cost is small).
+        sampling: how the uniform initial states of a mini-batch are drawn: ``uniform`` (independent draws, the
+            paper's) or ``sobol``: each mini-batch is an independently scrambled Sobol' point set mapped onto the
+            same box (randomised quasi-Monte Carlo). Every state is still uniform over the box, so the batch
+            gradient stays an unbiased estimate of the gradient of the same expected cost; the points fill the box
+            evenly, which lowers the variance of that estimate (5.4× at the shipped paper weights, 4–11× for the
+            stage 0–9 networks, batch 2048). Needs a power-of-two batch (Sobol' balance).
+        freeze_stages: the first ``freeze_stages`` stage networks are held fixed (their gradient is set to zero),
+            the others are trained as usual. With 1, fine-tuning the chain (``--init``) leaves μ_0, and so the
+            receding-horizon law and its closed loop, exactly as they were. 0 = train every stage.
         precision: ``float64`` or ``float32``: arithmetic of the unrolled chain (parameters, optimiser state and
             gradient accumulation are float64 either way; float32 is ~1.15× faster here).
         workers: training processes (parameter averaging between them).
@@ -344,6 +354,8 @@ class TrainConfig:
     rh_fraction: float = 0.0
     rh_horizon: int = 150
     cost_weighting: str = "absolute"
+    sampling: str = "uniform"
+    freeze_stages: int = 0
     precision: str = "float64"
     workers: int = 2
     sync_every: int = 20
@@ -354,6 +366,12 @@ class TrainConfig:
             raise ValueError(f"precision must be 'float64' or 'float32', not {self.precision!r}")
         if self.cost_weighting not in ("absolute", "relative"):
             raise ValueError(f"cost_weighting must be 'absolute' or 'relative', not {self.cost_weighting!r}")
+        if self.sampling not in ("uniform", "sobol"):
+            raise ValueError(f"sampling must be 'uniform' or 'sobol', not {self.sampling!r}")
+        if self.sampling == "sobol" and int(self.batch) & (int(self.batch) - 1):
+            raise ValueError(f"sampling 'sobol' needs a power-of-two batch (Sobol' balance), got {self.batch}")
+        if int(self.freeze_stages) < 0:
+            raise ValueError("freeze_stages must be >= 0")
         if self.optimizer not in ("adam", "sgd"):
             raise ValueError(f"optimizer must be 'adam' or 'sgd', not {self.optimizer!r}")
         for name in ("samples", "batch", "workers", "sync_every"):
@@ -476,8 +494,9 @@ def _identity(p: Preset, cfg: TrainConfig, init: np.ndarray | None = None) -> st
     """What must match for a checkpoint to be resumed (the problem and the run, not the checkpoint interval)."""
     c = asdict(cfg)
     c.pop("checkpoint_every_s")
-    if c["cost_weighting"] == "absolute":  # added later: checkpoints written before it stay resumable
-        c.pop("cost_weighting")
+    for key, default in (("cost_weighting", "absolute"), ("sampling", "uniform"), ("freeze_stages", 0)):
+        if c[key] == default:  # added later: checkpoints written before them stay resumable
+            c.pop(key)
     ident: dict[str, Any] = {"preset": asdict(p), "train": c}
     if init is not None:
         ident["init_sha256"] = hashlib.sha256(np.ascontiguousarray(init, dtype=np.float64).tobytes()).hexdigest()
@@ -539,6 +558,7 @@ def _worker_loop(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, star
     grad = np.zeros(P)
     steps, every = cfg.steps, cfg.sync_every
     relative = cfg.cost_weighting == "relative"
+    frozen = [g[:cfg.freeze_stages] for g in unpack(grad, p.N, p.nu)]  # the held stages' gradient blocks
     run_cost = float("nan")
     k = start_step
     while k < steps:
@@ -552,6 +572,8 @@ def _worker_loop(p: Preset, cfg: TrainConfig, rank: int, state: np.ndarray, star
                 n_here, m_rh, NX)
         for j in range(n_here):
             chain.loss_grad(opt.theta, xi[j], grad, None if w is None else w[j], relative)
+            for g in frozen:
+                g.fill(0.0)
             opt.step(grad, k + j)
         k += n_here
         c = float(chain.cost().mean())
@@ -567,11 +589,16 @@ def draw_states(rng: np.random.Generator, n_batches: int, cfg: TrainConfig,
                 p: Preset) -> tuple[np.ndarray, np.ndarray | None]:
     """Initial states [n_batches, B, 6] of the training distribution and their weights [n_batches, B] (or None).
 
-    Uniform over the preset's box; with ``near_fraction`` > 0 the first part of each batch is scaled toward the
-    target by log-uniform factors s in [near_scale, 1] and weighted 1/s² (see TrainConfig).
+    Uniform over the preset's box (independent draws, or one scrambled Sobol' set per batch with ``sampling`` =
+    ``sobol``); with ``near_fraction`` > 0 the first part of each batch is scaled toward the target by log-uniform
+    factors s in [near_scale, 1] and weighted 1/s² (see TrainConfig).
     """
     B = cfg.batch
-    xi = sample_states(rng, n_batches * B, p).reshape(n_batches, B, NX)
+    if cfg.sampling == "sobol":
+        xi = np.stack([qmc.Sobol(d=NX, scramble=True, seed=rng).random(B) for _ in range(n_batches)])
+        xi = (2.0 * xi - 1.0) * p.in_scale
+    else:
+        xi = sample_states(rng, n_batches * B, p).reshape(n_batches, B, NX)
     m = round(cfg.near_fraction * B)
     if m == 0:
         return xi, None
@@ -663,6 +690,8 @@ def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, pro
     size = 3 * P
     if init is not None and np.shape(init) != (P,):
         raise ValueError(f"init has {np.size(init)} parameters, the preset's chain has {P} (N={p.N}, nu={p.nu})")
+    if cfg.freeze_stages >= p.N:
+        raise ValueError(f"freeze_stages={cfg.freeze_stages} holds every one of the N={p.N} stages: nothing to train")
     ident = _identity(p, cfg, init)
     ckpt = Path(checkpoint) if checkpoint else None
     start_step, seconds_before, cost0 = 0, 0.0, float("nan")

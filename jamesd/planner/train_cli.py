@@ -154,6 +154,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cost-weighting", choices=("absolute", "relative"),
                     help=f"minimise the expected cost or the expected relative cost J/J_current (default "
                          f"{d.cost_weighting})")
+    ap.add_argument("--sampling", choices=("uniform", "sobol"),
+                    help=f"initial states of a batch: independent uniform draws or one scrambled Sobol' set "
+                         f"(same distribution, lower gradient variance; power-of-two batch) (default {d.sampling})")
+    ap.add_argument("--freeze-stages", type=int, metavar="K",
+                    help=f"hold the first K stage networks fixed (1 keeps mu_0, the RH law, as it is) "
+                         f"(default {d.freeze_stages})")
     ap.add_argument("--precision", choices=("float64", "float32"), help=f"chain arithmetic (default {d.precision})")
     ap.add_argument("--workers", type=int, help=f"training processes (default {d.workers})")
     ap.add_argument("--sync-every", type=int, help=f"steps between parameter averagings (default {d.sync_every})")
@@ -187,7 +193,7 @@ def configure(args: argparse.Namespace) -> tuple[Preset, erim.TrainConfig]:
            "lr": args.lr, "lr_final": args.lr_final, "momentum": args.momentum, "workers": args.workers,
            "precision": args.precision, "near_fraction": args.near_fraction, "near_scale": args.near_scale,
            "rh_fraction": args.rh_fraction, "sync_every": args.sync_every, "checkpoint_every_s": args.checkpoint_every,
-           "cost_weighting": args.cost_weighting}
+           "cost_weighting": args.cost_weighting, "sampling": args.sampling, "freeze_stages": args.freeze_stages}
     for key, value in cli.items():
         if value is not None:
             train[key] = coerce_train_field(key, value)
