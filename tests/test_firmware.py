@@ -595,8 +595,9 @@ def _reference_step_trajectory(a) -> int:
     return a.xf
 
 
-def _reference_axis_cycle(board, a, ticks: int, i: int) -> None:
-    """One axis of the 1 kHz cycle composed of the firmware's steps (the slow, obviously-right form)."""
+def _reference_axis_cycle(board, a, ticks: int) -> int:
+    """One axis of the 1 kHz cycle composed of the firmware's steps (the slow, obviously-right form); returns the
+    PWM output (the cycle stores it and the bridge state, a.pad)."""
     from jamesd.emulator import firmware as fw
 
     pos = ticks + a.enc_offset
@@ -622,9 +623,7 @@ def _reference_axis_cycle(board, a, ticks: int, i: int) -> None:
             a.pad = False
             a.mode = fw.MODE_IDLE
         board._saturate(a, 0)
-        board.bridge[i] = a.pad
-        board.pwm[i] = 0
-        return
+        return 0
     error_old = a.error
     e = fw._sat16(a.desired - pos)
     a.error = e
@@ -634,8 +633,7 @@ def _reference_axis_cycle(board, a, ticks: int, i: int) -> None:
         a.integral += fw._sat16(fw._shr(e * a.ki, a.kr))
     a.pd = p + d + a.ko
     board._saturate(a, a.pd + a.integral)
-    board.bridge[i] = a.pad
-    board.pwm[i] = a.pid if a.pad else 0
+    return a.pid if a.pad else 0
 
 
 def _random_command(rng, gen: str) -> tuple[str, bytes]:

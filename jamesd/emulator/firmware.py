@@ -468,8 +468,12 @@ class BoardFirmware:
             if not self._execute(ident, data):
                 break  # an unknown command code returns from can_interface(): the rest waits a cycle
         a0, a1 = self.axes
-        self._axis_cycle(a0, ticks0, 0)
-        self._axis_cycle(a1, ticks1, 1)
+        pwm = self.pwm
+        bridge = self.bridge
+        pwm[0] = self._axis_cycle(a0, ticks0)
+        bridge[0] = a0.pad
+        pwm[1] = self._axis_cycle(a1, ticks1)
+        bridge[1] = a1.pad
         if self.mask:
             self._broadcast(out)
         c = self.counter + 1
@@ -499,8 +503,9 @@ class BoardFirmware:
 
     # -- the 1 ms cycle --------------------------------------------------------------------------------------------
 
-    def _axis_cycle(self, a: _Axis, ticks: int, i: int) -> None:
-        """One axis of the cycle: encoder, speed/accel, in-position, desired + PID, saturation, PWM.
+    def _axis_cycle(self, a: _Axis, ticks: int) -> int:
+        """One axis of the cycle: encoder, speed/accel, in-position, desired + PID, saturation; returns the PWM
+        output (counts; 0 with the bridge off or the axis idle). The caller stores it and the bridge state (a.pad).
 
         The hot path of the emulator (2 boards x 2 axes x 1 kHz), so the POSITION trajectory step
         (:meth:`_Axis.step_trajectory` + :meth:`_Axis.clamp_desired`), compute_pid2 and ENFORCE_LIMITS
@@ -570,9 +575,7 @@ class BoardFirmware:
                 a.pad = False
                 a.mode = MODE_IDLE
             self._saturate(a, 0)
-            self.bridge[i] = a.pad
-            self.pwm[i] = 0
-            return
+            return 0
         # compute_pid2 (integer PID, sign-symmetric shifts)
         error_old = a.error
         e = desired - pos
@@ -618,9 +621,7 @@ class BoardFirmware:
             integral = -ilim
         a.integral = integral
         a.pid = pid
-        pad = a.pad
-        self.bridge[i] = pad
-        self.pwm[i] = pid if pad else 0
+        return pid if a.pad else 0
 
     @staticmethod
     def _saturate(a: _Axis, out: int) -> None:
