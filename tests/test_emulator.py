@@ -306,6 +306,7 @@ def test_real_time_run_keeps_pace_and_view_needs_a_display(monkeypatch: pytest.M
     bus = can.Bus(interface="virtual", channel=f"emu-{next(_channels)}")
     try:
         emu = Emulator(ROBOT, bus, view=True)
+        assert emu.arm.options.profile  # the viewer shows MuJoCo's timers
         with caplog.at_level("WARNING"):
             emu.run(threading.Event(), duration_s=0.3)
         assert "needs a display" in caplog.text

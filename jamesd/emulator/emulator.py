@@ -88,7 +88,8 @@ class Emulator:
         motor: the motor model (default :class:`MotorModel`).
         arm_options: further physics options (``elastic=True`` above turns its ``elastic`` on).
         board_phases: broadcast slot phase (0..4) per board address (default 0 for all).
-        view: open MuJoCo's passive viewer in :meth:`run` when a display exists.
+        view: open MuJoCo's passive viewer in :meth:`run` when a display exists (MuJoCo's profiler stays on for
+            it: ``ArmOptions.profile``).
 
     Raises:
         ValueError: unknown firmware generation, or an inconsistent configuration.
@@ -110,6 +111,8 @@ class Emulator:
         opts = arm_options or ArmOptions()
         if elastic and not opts.elastic:
             opts = dataclasses.replace(opts, elastic=True)
+        if view and not opts.profile:
+            opts = dataclasses.replace(opts, profile=True)  # the viewer's profiler shows MuJoCo's timers
         self.arm = ArmPhysics(robot, motor=motor, options=opts, start_q_deg=start_q_deg)
         phases = board_phases or {}
         self.boards: dict[int, BoardFirmware] = {
