@@ -13,7 +13,8 @@ Prints tables and writes every number to a JSON file (``--json``, default ``plan
   found (default ``weights/*.npz``); also ``mu0(x)`` with the copy of ξ in and of u out.
 * exact MPC step: the time to re-solve the FH problem for one state warm-started with the shifted previous plan
   (``jamesd.planner.exact.ExactSolver``), median over closed-loop runs from held-out states; also the same step
-  with scipy's general-purpose L-BFGS-B (``solve_lbfgsb``) for comparison. Ratio = MPC step / μ_0.
+  with scipy's general-purpose L-BFGS-B (``solve_lbfgsb``) for comparison. Ratio = MPC step / μ_0. "numpy floor":
+  the three numpy calls of a one-hidden-layer forward pass alone (same shapes, nothing else), timed the same way.
 * gaps: ``jamesd.planner.exact.certify`` of each weights file (FH chain vs exact FH optimum, RH closed loop vs
   exact MPC; mean, p95, max relative gap).
 * training: samples/s of a short timed run of the ERIM trainer (``jamesd.planner.erim.train``).
@@ -81,6 +82,40 @@ def time_mu0(net: Any, blocks: int = 31, calls: int = 1000) -> dict:
     per_call = np.asarray(forward) - np.asarray(write_only)
     return {"median_us": float(np.median(per_call)), "min_us": float(np.min(per_call)),
             "call_median_us": float(np.median(call)), "blocks": blocks, "calls_per_block": calls}
+
+
+def time_numpy_floor(net: Any, blocks: int = 31, calls: int = 1000) -> dict:
+    """Median µs of the three numpy calls any one-hidden-layer forward pass in numpy needs, with nothing else.
+
+    The same shapes as μ_0 (hidden ``[ν, 7] @ [ξ, 1]``, the logistic on ν values, output ``[3, ν+1] @ [h, 1]``),
+    preallocated outputs, timed like :func:`time_mu0` (write loop subtracted): the floor of a numpy μ_0 on this
+    machine, against which the μ_0 goal can be read.
+    """
+    from scipy.special import expit
+
+    nu = net.nu
+    rng = np.random.default_rng(3)
+    hidden = np.asfortranarray(rng.standard_normal((nu, NX + 1))).dot
+    output = np.ascontiguousarray(rng.standard_normal((3, nu + 1))).dot
+    xi, h, y = np.ones(NX + 1), np.ones(nu + 1), np.zeros(3)
+    hv, buf = h[:nu], xi[:NX]
+    xs = list(sample_states(np.random.default_rng(1), calls, net.preset()))
+    forward, write_only = [], []
+    for _ in range(blocks):
+        t0 = time.perf_counter_ns()
+        for x in xs:
+            buf[:] = x
+            hidden(xi, hv)
+            expit(hv, hv)
+            output(h, y)
+        t1 = time.perf_counter_ns()
+        for x in xs:
+            buf[:] = x
+        t2 = time.perf_counter_ns()
+        forward.append((t1 - t0) / calls / 1e3)
+        write_only.append((t2 - t1) / calls / 1e3)
+    per_call = np.asarray(forward) - np.asarray(write_only)
+    return {"median_us": float(np.median(per_call)), "min_us": float(np.min(per_call))}
 
 
 def time_mpc_step(p: Preset, n_states: int, steps: int) -> dict:
@@ -260,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     if "timing" in sections:
         print("\ntiming (one state; this machine, single-threaded BLAS for the solver)")
         print(f"  {'weights / preset':<22} {'μ_0 median':>11} {'exact MPC step':>20} {'ratio':>8} "
-              f"{'L-BFGS-B MPC step':>18} {'ratio':>9}")
+              f"{'L-BFGS-B MPC step':>18} {'ratio':>9} {'numpy floor':>12}")
         n_states, steps = (2, 60) if args.quick else (5, 150)
         lb_states, lb_steps = (1, 5) if args.quick else (2, 15)
         mpc_cache: dict[str, dict] = {}
@@ -271,11 +306,13 @@ def main(argv: list[str] | None = None) -> int:
                 mpc_cache[key] = {"exact": time_mpc_step(p, n_states, steps),
                                   "lbfgsb": time_lbfgsb_step(p, lb_states, lb_steps)}
             mu = time_mu0(net)
+            mu["numpy_floor"] = time_numpy_floor(net)
             mpc, lb = mpc_cache[key]["exact"], mpc_cache[key]["lbfgsb"]
             ratio = mpc["median_ms"] * 1e3 / mu["median_us"]
             ratio_lb = lb["median_ms"] * 1e3 / mu["median_us"]
             print(f"  {wname:<22} {mu['median_us']:8.2f} µs {mpc['median_ms']:8.3f} ms "
-                  f"({mpc['iterations_median']:.0f} it) {ratio:7.0f}× {lb['median_ms']:15.1f} ms {ratio_lb:8.0f}×")
+                  f"({mpc['iterations_median']:.0f} it) {ratio:7.0f}× {lb['median_ms']:15.1f} ms {ratio_lb:8.0f}× "
+                  f"{mu['numpy_floor']['median_us']:9.2f} µs")
             report["weights"].setdefault(wname, {})["timing"] = {"mu0": mu, "exact_mpc_step": mpc,
                                                                  "lbfgsb_mpc_step": lb, "ratio_exact": ratio,
                                                                  "ratio_lbfgsb": ratio_lb}

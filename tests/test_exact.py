@@ -204,3 +204,23 @@ def test_certify_rejects_a_broken_policy() -> None:
         certify(lambda i, xi: np.full((len(xi), NU), np.nan), TINY, n_fh=3, n_rh=2, rh_steps=3)
     with pytest.raises(ValueError, match="expected"):
         certify(lambda i, xi: np.zeros((len(xi), 2)), TINY, n_fh=3, n_rh=2, rh_steps=3)
+
+
+def test_benchmark_timing_section_reports_the_numpy_floor(tmp_path) -> None:
+    """benchmarks/planner.py --only timing: μ0, the exact MPC step, both ratios and the numpy floor, per file."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "planner.py"
+    spec = importlib.util.spec_from_file_location("planner_benchmark", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "bench.json"
+    assert mod.main(["--only", "timing", "--quick", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert set(rep["weights"]) >= {"paper_rh.npz", "reach_rh.npz"}
+    for w in rep["weights"].values():
+        t = w["timing"]
+        assert t["mu0"]["median_us"] > 0 and t["mu0"]["numpy_floor"]["median_us"] > 0
+        assert t["ratio_exact"] == pytest.approx(t["exact_mpc_step"]["median_ms"] * 1e3 / t["mu0"]["median_us"])
+        assert t["ratio_lbfgsb"] > t["ratio_exact"]  # the general-purpose solver is the slower one
