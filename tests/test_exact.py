@@ -181,8 +181,8 @@ def test_certify_sees_a_suboptimal_policy() -> None:
     assert other["fh"]["mean_cost_exact"] != cert["fh"]["mean_cost_exact"]
 
 
-def test_benchmark_reach_and_arm_sections(tmp_path) -> None:
-    """benchmarks/planner.py as a user runs it (the step-response and arm-speed sections, quick sizes)."""
+def _planner_benchmark():
+    """benchmarks/planner.py as a module (it is a script, not part of the package)."""
     import importlib.util
     from pathlib import Path
 
@@ -190,6 +190,12 @@ def test_benchmark_reach_and_arm_sections(tmp_path) -> None:
     spec = importlib.util.spec_from_file_location("planner_benchmark", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_benchmark_reach_and_arm_sections(tmp_path) -> None:
+    """benchmarks/planner.py as a user runs it (the step-response and arm-speed sections, quick sizes)."""
+    mod = _planner_benchmark()
     out = tmp_path / "bench.json"
     assert mod.main(["--only", "reach", "--only", "arm", "--quick", "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
@@ -208,13 +214,7 @@ def test_certify_rejects_a_broken_policy() -> None:
 
 def test_benchmark_timing_section_reports_the_numpy_floor(tmp_path) -> None:
     """benchmarks/planner.py --only timing: μ0, the exact MPC step, both ratios and the numpy floor, per file."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "planner.py"
-    spec = importlib.util.spec_from_file_location("planner_benchmark", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _planner_benchmark()
     out = tmp_path / "bench.json"
     assert mod.main(["--only", "timing", "--quick", "--json", str(out)]) == 0
     rep = json.loads(out.read_text())

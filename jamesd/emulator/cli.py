@@ -74,7 +74,7 @@ def main(argv: Sequence[str] | None = None, stop: threading.Event | None = None)
     firmware = args.firmware or (cfg.robot.firmware if cfg.robot.firmware in GENERATIONS else "g1")
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=bitrate)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+    except Exception as exc:  # python-can raises many types (CanError, OSError, ImportError, ValueError, ...)
         print(f"jamesd-emulator: cannot open CAN interface {args.interface!r} channel {args.channel!r}: {exc}",
               file=sys.stderr)
         return 2
