@@ -41,7 +41,7 @@ def test_small_command_far_from_limits_passes_unchanged(layer):
     cmd = np.array([0.1, -0.2, 0.05, 0.3])
     res = layer.apply(Q_MID, cmd, DT)
     np.testing.assert_array_equal(res.qdot, cmd)
-    assert not res.saturated and res.scale == 1.0 and res.limited == 0 and res.fault is None
+    assert not res.saturated and res.scale == 1.0 and not res.limited.any() and res.fault is None
 
 
 def test_fast_command_is_scaled_uniformly_keeping_its_direction(layer):
@@ -49,7 +49,7 @@ def test_fast_command_is_scaled_uniformly_keeping_its_direction(layer):
     res = layer.apply(Q_MID, cmd, DT)
     assert np.max(np.abs(res.qdot)) == pytest.approx(QD_MAX)
     np.testing.assert_allclose(res.qdot, cmd * (QD_MAX / 2.0))  # same direction, not per-joint clipping
-    assert res.saturated and res.scale == pytest.approx(QD_MAX / 2.0) and res.limited == 0
+    assert res.saturated and res.scale == pytest.approx(QD_MAX / 2.0) and not res.limited.any()
     assert layer.n_saturated == 1
 
 
@@ -70,14 +70,14 @@ def test_joint_at_its_limit_stops_only_that_joint(layer):
     res = layer.apply(q, cmd, DT)
     assert res.qdot[1] == 0.0
     np.testing.assert_array_equal(res.qdot[[0, 2, 3]], cmd[[0, 2, 3]])
-    assert res.limited == 0b0010 and res.limited_joints() == (1,) and res.saturated
+    assert res.limited.tolist() == [False, True, False, False] and res.limited_joints() == (1,) and res.saturated
 
 
 def test_joint_at_its_limit_may_move_back_inward(layer):
     q = Q_MID.copy()
     q[3] = Q_MIN[3]
     res = layer.apply(q, np.array([0.0, 0.0, 0.0, 0.2]), DT)
-    assert res.qdot[3] == pytest.approx(0.2) and res.limited == 0
+    assert res.qdot[3] == pytest.approx(0.2) and not res.limited.any()
 
 
 @pytest.mark.parametrize("side", ["min", "max"])
@@ -86,9 +86,9 @@ def test_joint_outside_its_range_only_moves_back_inward(layer, side):
     q[2] = Q_MIN[2] - 0.3 if side == "min" else Q_MAX[2] + 0.3
     inward = 1.0 if side == "min" else -1.0
     out = layer.apply(q, np.array([0.0, 0.0, -inward * 0.2, 0.0]), DT)
-    assert out.qdot[2] == 0.0 and out.limited == 0b0100
+    assert out.qdot[2] == 0.0 and out.limited_joints() == (2,)
     back = layer.apply(q, np.array([0.0, 0.0, inward * 0.2, 0.0]), DT)
-    assert back.qdot[2] == pytest.approx(inward * 0.2) and back.limited == 0
+    assert back.qdot[2] == pytest.approx(inward * 0.2) and not back.limited.any()
 
 
 def test_outward_speed_inside_the_margin_is_proportional_to_the_distance(layer):
@@ -137,7 +137,7 @@ def test_limit_clamp_comes_before_scaling(layer):
     q[1] = Q_MAX[1]
     res = layer.apply(q, np.array([0.2, 5.0, -0.1, 0.0]), DT)
     np.testing.assert_allclose(res.qdot, [0.2, 0.0, -0.1, 0.0])
-    assert res.scale == 1.0 and res.limited == 0b0010
+    assert res.scale == 1.0 and res.limited_joints() == (1,)
 
 
 @pytest.mark.parametrize(("where", "fault"), [("q", FAULT_Q), ("cmd", FAULT_COMMAND)])
@@ -162,25 +162,28 @@ def test_bad_period_gives_zero_command_and_a_fault(layer, dt):
     assert res.fault == FAULT_DT
 
 
-def test_wrong_length_is_a_fault_not_an_exception():
+def test_wrong_length_is_a_fault_not_an_exception(layer):
     res = limit_command(np.zeros(3), np.zeros(4), DT, Q_MIN, Q_MAX, QD_MAX, MARGIN)
     assert res.fault == FAULT_Q
     res = limit_command(Q_MID, np.zeros(5), DT, Q_MIN, Q_MAX, QD_MAX, MARGIN)
     assert res.fault == FAULT_COMMAND
+    res = layer.apply(Q_MID, np.zeros(3), DT)
+    assert res.fault == FAULT_COMMAND and res.qdot.shape == (4,) and not res.qdot.any()
 
 
 def test_result_is_reused_and_the_pure_function_matches_the_layer(layer):
     rng = np.random.default_rng(3)
     first = layer.apply(Q_MID, np.zeros(4), DT)
-    buf = first.qdot
+    buf, limited = first.qdot, first.limited
     for _ in range(200):
         q = rng.uniform(Q_MIN - 0.2, Q_MAX + 0.2)
         cmd = rng.normal(size=4)
         res = layer.apply(q, cmd, DT)
-        assert res is first and res.qdot is buf
-        pure = limit_command(q, cmd, DT, Q_MIN, Q_MAX, QD_MAX, MARGIN, SafetyResult())
+        assert res is first and res.qdot is buf and res.limited is limited
+        pure = limit_command(q, cmd, DT, Q_MIN, Q_MAX, QD_MAX, MARGIN, SafetyResult.zeros(4))
         np.testing.assert_array_equal(pure.qdot, res.qdot)
-        assert (pure.saturated, pure.scale, pure.limited) == (res.saturated, res.scale, res.limited)
+        np.testing.assert_array_equal(pure.limited, res.limited)
+        assert (pure.saturated, pure.scale) == (res.saturated, res.scale)
 
 
 def test_velocity_bounds_are_the_intervals_the_clamp_uses(layer):
@@ -188,44 +191,54 @@ def test_velocity_bounds_are_the_intervals_the_clamp_uses(layer):
     for _ in range(200):
         q = rng.uniform(Q_MIN - 0.05, Q_MAX + 0.05)
         lo, hi = layer.bounds(q, DT)
-        assert all(a <= 0.0 <= b for a, b in zip(lo, hi, strict=True))
+        assert np.all(lo <= 0.0) and np.all(hi >= 0.0)
+        pure_lo, pure_hi = velocity_bounds(q, DT, Q_MIN, Q_MAX, QD_MAX, MARGIN)
+        np.testing.assert_array_equal(pure_lo, lo)
+        np.testing.assert_array_equal(pure_hi, hi)
         # a command at the bounds (scaled below qd_max) passes the clamp untouched
         cmd = np.where(rng.random(4) < 0.5, lo, hi)
         cmd = np.where(np.isfinite(cmd), cmd, 0.0)
         cmd = cmd * min(1.0, QD_MAX / max(np.max(np.abs(cmd)), 1e-300))
         res = layer.apply(q, cmd, DT)
-        assert res.limited == 0
+        assert not res.limited.any()
         # anything beyond a finite bound is clamped to it
-        over = np.where(np.isfinite(hi), np.asarray(hi) + 0.1, 0.0)
+        lo, hi = layer.bounds(q, DT)
+        over = np.where(np.isfinite(hi), hi + 0.1, 0.0)
         res = layer.apply(q, over, DT)
         for i in range(4):
             if math.isfinite(hi[i]) and over[i] > 0:
                 assert res.qdot[i] <= hi[i] + 1e-15
     assert velocity_bounds([math.nan, 0, 0, 0], DT, Q_MIN, Q_MAX, QD_MAX, MARGIN)[1][0] == 0.0
-    assert velocity_bounds(Q_MID.tolist(), math.nan, Q_MIN, Q_MAX, QD_MAX, MARGIN) == ([0.0] * 4, [0.0] * 4)
+    for bounds in (velocity_bounds(Q_MID, math.nan, Q_MIN, Q_MAX, QD_MAX, MARGIN), layer.bounds(Q_MID, 0.0)):
+        assert [b.tolist() for b in bounds] == [[0.0] * 4, [0.0] * 4]
 
 
 def test_bad_limits_are_refused_at_construction():
     with pytest.raises(ValueError, match="q_min must be below"):
         SafetyLayer(SafetyConfig(), Q_MAX, Q_MIN)
-    with pytest.raises(ValueError, match="4 finite"):
-        SafetyLayer(SafetyConfig(), Q_MIN[:3], Q_MAX[:3])
-    with pytest.raises(ValueError, match="4 finite"):
+    with pytest.raises(ValueError, match="n finite"):
+        SafetyLayer(SafetyConfig(), Q_MIN[:3], Q_MAX)
+    with pytest.raises(ValueError, match="n finite"):
+        SafetyLayer(SafetyConfig(), np.zeros((2, 2)), np.ones((2, 2)))
+    with pytest.raises(ValueError, match="n finite"):
+        SafetyLayer(SafetyConfig(), [], [])
+    with pytest.raises(ValueError, match="n finite"):
         SafetyLayer(SafetyConfig(), np.full(4, math.nan), Q_MAX)
 
 
-def _documented_rules(q: np.ndarray, cmd: np.ndarray, dt: float, margin: float) -> tuple[np.ndarray, float, int]:
+def _documented_rules(q: np.ndarray, cmd: np.ndarray, dt: float, margin: float, q_min: np.ndarray = Q_MIN,
+                      q_max: np.ndarray = Q_MAX) -> tuple[np.ndarray, float, np.ndarray]:
     """The module docstring's rules in numpy (the reference for limit_command): per-joint clamp to the interval a
     limit allows — min(qd_max·d/margin, d/dt·(1 − 1e-12)) toward it at distance d > 0, none at or beyond it — then
-    one uniform scale to qd_max. Returns (qdot, scale, limited mask)."""
+    one uniform scale to qd_max. Returns (qdot, scale, limited [n] bool)."""
     ramp = QD_MAX / margin if margin > 0.0 else math.inf
     step = (1.0 - 1e-12) / dt
-    d_up, d_down = Q_MAX - q, q - Q_MIN
+    d_up, d_down = q_max - q, q - q_min
     with np.errstate(invalid="ignore"):  # inf·0 at zero margin: the d/dt bound decides
         allow_up = np.where(d_up > 0.0, np.fmin(ramp * d_up, step * d_up), 0.0)
         allow_down = np.where(d_down > 0.0, np.fmin(ramp * d_down, step * d_down), 0.0)
     clamped = np.where(cmd > allow_up, allow_up, np.where(-cmd > allow_down, -allow_down, cmd))
-    limited = int(sum(1 << i for i in range(4) if clamped[i] != cmd[i]))
+    limited = clamped != cmd
     peak = np.abs(clamped).max()
     scale = QD_MAX / peak if peak > QD_MAX else 1.0
     return (clamped * scale if scale != 1.0 else clamped), scale, limited
@@ -234,9 +247,8 @@ def _documented_rules(q: np.ndarray, cmd: np.ndarray, dt: float, margin: float) 
 @pytest.mark.parametrize("margin", [MARGIN, 0.0])
 def test_limit_command_is_the_documented_rules_on_random_inputs(layer, margin):
     """Random joint angles inside, at and beyond the limits and commands up to 10x the saturation: the clamp and the
-    uniform scaling equal the documented rules, and apply / apply_floats / limit_command agree exactly."""
+    uniform scaling equal the documented rules, and SafetyLayer.apply and limit_command agree exactly."""
     rng = np.random.default_rng(11)
-    twin = SafetyLayer(SafetyConfig(), Q_MIN, Q_MAX)
     for k in range(3000):
         q = rng.uniform(Q_MIN - 0.05, Q_MAX + 0.05)
         if k % 4 == 0:  # exactly at a limit, or a hair inside/outside
@@ -249,65 +261,82 @@ def test_limit_command_is_the_documented_rules_on_random_inputs(layer, margin):
         want, scale, limited = _documented_rules(q, cmd, dt, margin)
         res = limit_command(q, cmd, dt, Q_MIN, Q_MAX, QD_MAX, margin)
         np.testing.assert_allclose(res.qdot, want, rtol=1e-15, atol=0.0)
-        assert res.scale == pytest.approx(scale, rel=1e-15) and res.limited == limited and res.fault is None
-        assert res.saturated == (scale != 1.0 or limited != 0)
-        assert res.qdot_list == res.qdot.tolist()
+        assert res.scale == pytest.approx(scale, rel=1e-15) and res.fault is None
+        np.testing.assert_array_equal(res.limited, limited)
+        assert res.saturated == (scale != 1.0 or limited.any())
         if margin == MARGIN:
             a = layer.apply(q, cmd, dt)
-            b = twin.apply_floats(q.tolist(), tuple(cmd.tolist()), dt)
             np.testing.assert_array_equal(a.qdot, res.qdot)
-            np.testing.assert_array_equal(b.qdot, res.qdot)
-            assert b.qdot_list == a.qdot_list and (b.saturated, b.scale, b.limited) == (a.saturated, a.scale, a.limited)
+            np.testing.assert_array_equal(a.limited, res.limited)
+            assert (a.saturated, a.scale) == (res.saturated, res.scale)
     if margin == MARGIN:
-        assert (layer.n_calls, layer.n_saturated, layer.n_limited) == (twin.n_calls, twin.n_saturated, twin.n_limited)
-        assert layer.n_limited > 0 and layer.n_saturated > layer.n_limited
+        assert layer.n_calls == 3000 and layer.n_limited > 0 and layer.n_saturated > layer.n_limited
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # 1e308 rad from a limit: an inf bound
 def test_huge_finite_values_are_not_taken_for_non_finite_ones(layer):
-    """The finiteness screen sums the four values; a sum that overflows from finite terms is no fault."""
     q = np.array([1e308, 1e308, -1e308, 0.5])  # far outside the limits, but finite: every joint may only go inward
     res = layer.apply(q, np.array([0.1, 0.1, 0.1, 0.1]), DT)
     assert res.fault is None and res.qdot[0] == 0.0 and res.qdot[1] == 0.0 and res.qdot[2] > 0.0
     res = layer.apply(Q_MID, np.array([1e308, 1e308, 0.0, 0.0]), DT)
     assert res.fault is None and np.max(np.abs(res.qdot)) <= QD_MAX
-    res = layer.apply_floats([1e308, 1e308, 0.0, math.nan], [0.0] * 4, DT)
-    assert res.fault == FAULT_Q and res.qdot_list == [0.0] * 4 and not res.qdot.any()
+    res = layer.apply(np.array([1e308, 1e308, 0.0, math.nan]), np.zeros(4), DT)
+    assert res.fault == FAULT_Q and not res.qdot.any()
 
 
 @pytest.mark.parametrize("margin_deg", [5.0, 0.0])
-def test_apply_floats_fast_path_equals_the_full_rules_at_its_edges(monkeypatch, margin_deg):
-    """apply_floats skips the clamp/scale work when no limit can bind and |qdot| < qd_max; at and around the edge
-    of that region (joint angles a hair inside/outside it, speeds a hair below/above qd_max, several hold times)
-    its result equals limit_command's exactly, and both paths are exercised."""
-    import jamesd.control.safety as safety_mod
-
+def test_apply_equals_the_documented_rules_exactly_where_the_limits_start_to_bind(margin_deg):
+    """Joint angles a hair inside/outside the distance max(margin, qd_max·dt) at which a limit starts to bind a
+    command of qd_max, speeds a hair below/above qd_max, several hold times: apply equals the documented rules
+    bit for bit (min(ramp·d, step·d) is computed as min(ramp, step)·d: the same float, rounding being monotone)."""
     layer = SafetyLayer(SafetyConfig(limit_margin_deg=margin_deg), Q_MIN, Q_MAX)
-    slow_calls = []
-    real_limit = safety_mod._limit
-    monkeypatch.setattr(safety_mod, "_limit", lambda *a: slow_calls.append(1) or real_limit(*a))
     rng = np.random.default_rng(12)
     margin = math.radians(margin_deg)
-    fast = 0
+    changed = 0
     for k in range(6000):
         dt = float(rng.choice([0.005, 0.015, 0.05, 1.0]))
-        edge = 1.001 * max(margin, QD_MAX * dt)
+        edge = max(margin, QD_MAX * dt)
         q = rng.uniform(Q_MIN + edge, Q_MAX - edge)
         i = int(rng.integers(4))
         q[i] = (Q_MIN[i] + edge, Q_MAX[i] - edge)[k % 2] * (1.0 + rng.choice([0.0, 1e-15, -1e-15, 1e-6, -1e-6]))
         cmd = rng.uniform(-QD_MAX, QD_MAX, 4)
         cmd[int(rng.integers(4))] = rng.choice([1.0, -1.0]) * QD_MAX * (1.0 + rng.choice([0.0, 1e-16, -1e-16, -1e-3]))
-        before = len(slow_calls)
-        res = layer.apply_floats(q.tolist(), cmd.tolist(), dt)
-        fast += len(slow_calls) == before
-        want = limit_command(q, cmd, dt, Q_MIN, Q_MAX, QD_MAX, margin, SafetyResult())
-        np.testing.assert_array_equal(res.qdot, want.qdot)
-        assert res.qdot_list == want.qdot_list
-        assert (res.saturated, res.scale, res.limited, res.fault) == (want.saturated, want.scale, want.limited,
-                                                                      want.fault)
-    assert 1000 < fast < 5000  # both the fast and the full path ran
+        res = layer.apply(q, cmd, dt)
+        want, scale, limited = _documented_rules(q, cmd, dt, margin)
+        np.testing.assert_array_equal(res.qdot, want)
+        np.testing.assert_array_equal(res.limited, limited)
+        assert (res.saturated, res.scale, res.fault) == (scale != 1.0 or limited.any(), scale, None)
+        changed += res.saturated
+    assert 100 < changed < 5900  # commands changed and unchanged both ran
 
 
-def test_apply_floats_writes_a_replaced_result_array(layer):
-    layer.result.qdot = np.full(4, 9.0)  # a caller swapped the buffer: the fast path must write the new one
-    res = layer.apply_floats(Q_MID.tolist(), [0.1, -0.1, 0.0, 0.2], DT)
-    assert res.qdot.tolist() == [0.1, -0.1, 0.0, 0.2] == res.qdot_list
+def test_apply_writes_a_replaced_result_array(layer):
+    layer.result.qdot = np.full(4, 9.0)  # a caller swapped the buffer: apply writes the new one
+    res = layer.apply(Q_MID, np.array([0.1, -0.1, 0.0, 0.2]), DT)
+    assert res.qdot is layer.result.qdot and res.qdot.tolist() == [0.1, -0.1, 0.0, 0.2]
+
+
+def test_seven_joints_follow_the_documented_rules():
+    """Nothing assumes 4 joints: a 7-joint layer with its own limits obeys the same rules, clamps only the joints
+    at their limits and reports them per joint."""
+    rng = np.random.default_rng(13)
+    q_min = np.radians([-95.0, 0.0, -37.0, 15.5, -90.0, -90.0, -20.0])
+    q_max = np.radians([10.0, 160.8, 80.0, 106.0, 90.0, 0.0, 40.0])
+    layer = SafetyLayer(SafetyConfig(), q_min, q_max)
+    assert layer.n_joints == 7 and layer.result.qdot.shape == (7,)
+    for k in range(2000):
+        q = rng.uniform(q_min - 0.05, q_max + 0.05)
+        if k % 3 == 0:
+            i = int(rng.integers(7))
+            q[i] = (q_min[i], q_max[i])[k % 2]
+        cmd = rng.normal(0.0, rng.choice([0.05, 0.5, 4.0]), 7)
+        dt = float(rng.choice([DT, 0.05]))
+        res = layer.apply(q, cmd, dt)
+        want, _, limited = _documented_rules(q, cmd, dt, MARGIN, q_min, q_max)
+        np.testing.assert_array_equal(res.qdot, want)
+        np.testing.assert_array_equal(res.limited, limited)
+        assert res.limited_joints() == tuple(np.flatnonzero(limited).tolist())
+        lo, hi = layer.bounds(q, dt)
+        assert lo.shape == hi.shape == (7,) and np.all(lo <= 0.0) and np.all(hi >= 0.0)
+    assert layer.n_limited > 0
+    assert layer.apply(q_min[:4], np.zeros(4), DT).fault == FAULT_Q
