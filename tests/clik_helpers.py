@@ -1,11 +1,14 @@
-"""Shared helpers for the CLIK/safety tests: James's arm kinematics in radians and a pure-kinematic closed loop."""
+"""Shared helpers for the CLIK/safety/IK tests: James's arm kinematics in radians, a 7-joint serial chain, and a
+pure-kinematic closed loop."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
+import pinocchio as pin
 
 from jamesd.config import CLIKConfig, RobotConfig, SafetyConfig
 from jamesd.control.clik import CLIK
@@ -24,15 +27,67 @@ def arm() -> ArmKinematics:
     return ArmKinematics()
 
 
+class Kinematics(Protocol):
+    def fk(self, q: np.ndarray) -> np.ndarray: ...
+
+    def fk_jac(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class SerialChain:
+    """A chain of revolute joints built in Pinocchio from its geometry, with the two calls of ``ArmKinematics``.
+
+    Joint i sits at ``offsets[i]`` (m) from joint i − 1 and turns about ``axes[i]``, both in the frame of joint
+    i − 1 after its rotation; the hand is ``tip`` (m) from the last joint. ``fk(q) -> x [3]`` (m) and
+    ``fk_jac(q) -> (x [3], J [3, n])`` (m/rad, world-aligned), new arrays.
+    """
+
+    def __init__(self, axes: Sequence[Sequence[float]], offsets: Sequence[Sequence[float]],
+                 tip: Sequence[float], q_min_deg: Sequence[float], q_max_deg: Sequence[float]) -> None:
+        self.model = pin.Model()
+        parent = 0
+        for i, (axis, offset) in enumerate(zip(axes, offsets, strict=True)):
+            a = np.asarray(axis, dtype=float)
+            parent = self.model.addJoint(parent, pin.JointModelRevoluteUnaligned(a / np.linalg.norm(a)),
+                                         pin.SE3(np.eye(3), np.asarray(offset, dtype=float)), f"j{i}")
+        self._fid = self.model.addFrame(pin.Frame("hand", parent, pin.SE3(np.eye(3), np.asarray(tip, dtype=float)),
+                                                  pin.FrameType.OP_FRAME))
+        self._data = self.model.createData()
+        self.q_min = np.radians(q_min_deg)
+        self.q_max = np.radians(q_max_deg)
+        self.n = self.model.nq
+
+    def fk_jac(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        J = pin.computeFrameJacobian(self.model, self._data, np.asarray(q, dtype=float), self._fid,
+                                     pin.LOCAL_WORLD_ALIGNED)
+        return self._data.oMf[self._fid].translation.copy(), J[:3].copy()
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        pin.forwardKinematics(self.model, self._data, np.asarray(q, dtype=float))
+        pin.updateFramePlacement(self.model, self._data, self._fid)
+        return self._data.oMf[self._fid].translation.copy()
+
+
+def arm7() -> SerialChain:
+    """A 7-joint arm shaped like iCub's (3 shoulder joints meeting at one point, elbow, 3 wrist joints; upper arm
+    0.15 m, forearm 0.137 m, hand 0.06 m) with iCub-like joint ranges (deg)."""
+    return SerialChain(
+        axes=[(0, 1, 0), (1, 0, 0), (0, 0, 1), (0, 1, 0), (0, 0, 1), (1, 0, 0), (0, 1, 0)],
+        offsets=[(0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, -0.15), (0, 0, 0), (0, 0, -0.137), (0, 0, 0)],
+        tip=(0, 0, -0.06),
+        q_min_deg=[-95.0, 0.0, -37.0, 15.5, -60.0, -80.0, -20.0],
+        q_max_deg=[10.0, 160.8, 80.0, 106.0, 60.0, 25.0, 25.0],
+    )
+
+
 @dataclass
 class Trace:
     """A closed-loop run sampled every tick."""
 
     t: np.ndarray  # (N,) s
-    q: np.ndarray  # (N, 4) rad, before the tick's command is applied
+    q: np.ndarray  # (N, n) rad, before the tick's command is applied
     x: np.ndarray  # (N, 3) m, measured hand position
     x_ref: np.ndarray  # (N, 3) m
-    qdot: np.ndarray  # (N, 4) rad/s, safe command
+    qdot: np.ndarray  # (N, n) rad/s, safe command
     saturated: np.ndarray  # (N,) bool
     integral: np.ndarray  # (N, 3) m·s after the tick
     k2: np.ndarray  # (N,) m²/rad²
@@ -42,14 +97,15 @@ Reference = Callable[[float], tuple[np.ndarray, np.ndarray]]
 
 
 def closed_loop(reference: Reference, duration_s: float, *, dt: float = 0.01, q0: np.ndarray | None = None,
-                cfg: CLIKConfig | None = None, kin: ArmKinematics | None = None, use_bounds: bool = True) -> Trace:
+                cfg: CLIKConfig | None = None, kin: Kinematics | None = None, use_bounds: bool = True,
+                q_min: np.ndarray = Q_MIN, q_max: np.ndarray = Q_MAX) -> Trace:
     """Integrate q with the safe command of the CLIK + safety chain (pure kinematics, explicit Euler at dt)."""
     kin = kin or arm()
-    clik = CLIK(cfg or CLIKConfig(), Q_MIN, Q_MAX)
-    safety = SafetyLayer(SafetyConfig(), Q_MIN, Q_MAX)
+    clik = CLIK(cfg or CLIKConfig(), q_min, q_max)
+    safety = SafetyLayer(SafetyConfig(), q_min, q_max)
     q = (Q_START if q0 is None else np.asarray(q0, dtype=float)).copy()
-    n = round(duration_s / dt)
-    tr = Trace(np.arange(n) * dt, np.zeros((n, 4)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 4)),
+    n, m = round(duration_s / dt), len(q_min)
+    tr = Trace(np.arange(n) * dt, np.zeros((n, m)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, m)),
                np.zeros(n, dtype=bool), np.zeros((n, 3)), np.zeros(n))
     saturated = False
     for k in range(n):

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
 import pytest
-from clik_helpers import Q_MAX, Q_MIN, Q_START, QD_MAX, arm, closed_loop
-from scipy.optimize import minimize
+from clik_helpers import Q_MAX, Q_MIN, Q_START, QD_MAX, arm, arm7, closed_loop
+from scipy.optimize import least_squares, minimize
 
 from jamesd.config import CLIKConfig, ConfigError, from_dict
 from jamesd.control.clik import (
@@ -21,6 +22,8 @@ from jamesd.control.clik import (
 )
 
 KIN = arm()
+ARM7 = arm7()
+ARM7_START = np.radians([-30.0, 30.0, 20.0, 50.0, 0.0, -20.0, 0.0])
 DEFAULT = CLIKConfig()
 # σ̄, k̄ of the paper read in decimetres (0.2 dm, 0.1 dm²): damping only near singularities (docs/clik.md)
 LIGHT_DAMPING = dataclasses.replace(DEFAULT, sigma_bar=0.02, k_bar=0.001)
@@ -88,14 +91,15 @@ def test_dls_velocity_matches_the_matrix_formula(projector):
 
 @pytest.mark.parametrize("cfg", [DEFAULT, LIGHT_DAMPING, dataclasses.replace(DEFAULT, null_projector="damped")],
                          ids=["paper-damping", "light-damping", "damped-projector"])
-def test_step_is_eqs_6_7_10_tick_after_tick_and_step_floats_is_the_same(cfg):
+def test_step_is_eqs_6_7_10_tick_after_tick(cfg):
     """CLIK.step against the documented equations in matrix form (numpy SVD, inverse, pseudo-inverse) over a run of
-    random ticks with the PI integral and its anti-windup; step_floats returns the same numbers as floats."""
+    random ticks with the PI integral and its anti-windup."""
     rng = np.random.default_rng(3)
-    clik, twin = CLIK(cfg, Q_MIN, Q_MAX), CLIK(cfg, Q_MIN, Q_MAX)
+    clik = CLIK(cfg, Q_MIN, Q_MAX)
     kp, ki, dt = cfg.ke * cfg.tau_e, cfg.ke, 0.01
     z = np.zeros(3)  # ∫e dt of eq. (10)
     checked = 0
+    buffer = clik.step(ZERO3, ZERO3, ZERO3, KIN.jacobian(Q_START), Q_START, dt, saturated=True)
     for k in range(600):
         q = rng.uniform(Q_MIN, Q_MAX)
         x, J = KIN.fk_jac(q)
@@ -108,9 +112,9 @@ def test_step_is_eqs_6_7_10_tick_after_tick_and_step_floats_is_the_same(cfg):
         J_dls = J.T @ np.linalg.inv(J @ J.T + k2 * np.eye(3))
         P = np.eye(4) - (np.linalg.pinv(J) if cfg.null_projector == "exact" else J_dls) @ J
         want = J_dls @ v + P @ limit_avoidance_velocity(q, Q_MIN, Q_MAX, cfg.null_gain)
-        got = clik.step(x_ref, xd_ref, x, J, q, dt, saturated).copy()
-        floats = twin.step_floats(x_ref.tolist(), xd_ref.tolist(), x.tolist(), J.tolist(), q.tolist(), dt, saturated)
-        assert floats == tuple(got.tolist()) and not twin._qdot.any()  # same numbers; step's buffer untouched
+        got = clik.step(x_ref, xd_ref, x, J, q, dt, saturated)
+        assert got is buffer  # the controller's own buffer, every tick
+        assert clik.last_sigma_min == pytest.approx(s, rel=1e-12, abs=1e-15) and not clik.last_held.any()
         assert clik.last_error_norm == pytest.approx(float(np.linalg.norm(e)), rel=1e-12)
         if s > 1e-3:  # away from singularities the matrix formulas are accurate enough to compare at 1e-12
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * (1.0 + np.abs(want).max()))
@@ -119,7 +123,6 @@ def test_step_is_eqs_6_7_10_tick_after_tick_and_step_floats_is_the_same(cfg):
         if not saturated and np.linalg.norm(e) < cfg.integral_zone_m:
             z = np.clip(z + e * dt, -cfg.integral_limit_m, cfg.integral_limit_m)
         np.testing.assert_allclose(clik.integral, z, rtol=0, atol=1e-15)
-        np.testing.assert_array_equal(twin.integral, clik.integral)
     assert checked > 500 and np.abs(z).max() > 0.0
 
 
@@ -190,6 +193,153 @@ def test_limit_avoidance_is_the_gradient_of_liegeois_distance():
 
 
 # ------------------------------------------------------------------------------------------------------------
+# any number of joints
+
+
+def _matrix_dls(J: np.ndarray, v: np.ndarray, qa: np.ndarray, k_bar: float, s_bar: float,
+                projector: str) -> tuple[np.ndarray, float]:
+    """Eq. (6)-(7) as the paper writes them, in matrices: σ_min from the eigenvalues of J Jᵀ, the inverse of the
+    damped 3×3 system, the projector from numpy's pseudo-inverse (none when det(J Jᵀ) < 1e-24; the determinant by
+    Cauchy–Binet, the sum of the squared 3×3 minors of J, which stays accurate near 0 where an LU of J Jᵀ does
+    not)."""
+    n = J.shape[1]
+    det_jjt = sum(np.linalg.det(J[:, list(cols)]) ** 2 for cols in itertools.combinations(range(n), 3))
+    s = math.sqrt(max(float(np.linalg.eigvalsh(J @ J.T)[0]), 0.0))
+    k2 = adaptive_damping(s, k_bar, s_bar)
+    J_dls = J.T @ np.linalg.inv(J @ J.T + k2 * np.eye(3))
+    if projector == "damped":
+        P = np.eye(n) - J_dls @ J
+    elif det_jjt < 1e-24:
+        P = np.zeros((n, n))
+    else:
+        P = np.eye(n) - np.linalg.pinv(J) @ J
+    return J_dls @ v + P @ qa, k2
+
+
+@pytest.mark.parametrize("projector", ["exact", "damped"])
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 7, 9])
+def test_dls_velocity_is_the_matrix_formula_for_any_number_of_joints(n, projector):
+    rng = np.random.default_rng(20 + n)
+    for k in range(200):
+        J = rng.normal(size=(3, n)) * rng.choice([0.05, 0.2, 1.0])
+        if n == 7 and k % 2:
+            J = ARM7.fk_jac(rng.uniform(ARM7.q_min, ARM7.q_max))[1]
+        v, qa = rng.normal(size=3) * 0.1, rng.normal(size=n) * 0.3
+        qd, k2, smin = dls_velocity(J, v, qa, DEFAULT.k_bar, DEFAULT.sigma_bar, projector)
+        want, want_k2 = _matrix_dls(J, v, qa, DEFAULT.k_bar, DEFAULT.sigma_bar, projector)
+        assert qd.shape == (n,) and k2 == pytest.approx(want_k2, abs=1e-12)
+        assert smin == (0.0 if n < 3 else pytest.approx(_svd_sigma_min(J), rel=1e-12))
+        np.testing.assert_allclose(qd, want, rtol=0, atol=1e-12 * (1.0 + np.abs(want).max()))
+        if projector == "exact" and n > 3:  # the null-space term does not move the hand
+            qd0, _, _ = dls_velocity(J, v, np.zeros(n), DEFAULT.k_bar, DEFAULT.sigma_bar)
+            assert np.linalg.norm(J @ (qd - qd0)) < 1e-12
+
+
+def test_sigma_min_of_any_number_of_joints_is_the_root_of_the_least_eigenvalue_of_j_jt():
+    rng = np.random.default_rng(6)
+    for n in range(1, 9):
+        for _ in range(50):
+            J = rng.normal(size=(3, n)) * rng.choice([1e-3, 0.2, 10.0])
+            lam = float(np.linalg.eigvalsh(J @ J.T)[0])
+            want = math.sqrt(lam) if n >= 3 else 0.0  # J Jᵀ is singular with fewer than 3 joints
+            assert jacobian_sigma_min(J) == pytest.approx(want, abs=1e-7 * float(np.linalg.norm(J, 2)))
+    assert math.isnan(jacobian_sigma_min(np.full((3, 5), math.nan)))
+
+
+def test_the_exact_null_space_of_seven_joints_is_four_dimensional_and_off_at_a_rank_loss():
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        J = ARM7.fk_jac(rng.uniform(ARM7.q_min, ARM7.q_max))[1]
+        P = np.column_stack([dls_velocity(J, ZERO3, e, DEFAULT.k_bar, DEFAULT.sigma_bar)[0] for e in np.eye(7)])
+        np.testing.assert_allclose(P, np.eye(7) - np.linalg.pinv(J) @ J, atol=1e-10)
+        assert np.linalg.matrix_rank(P, tol=1e-8) == 4 and np.abs(J @ P).max() < 1e-12
+    J = rng.normal(size=(3, 7))
+    J[2] = J[0] + J[1]  # rank 2: det(J Jᵀ) = 0, no null motion (as with 4 joints)
+    qd, _, _ = dls_velocity(J, ZERO3, rng.normal(size=7), DEFAULT.k_bar, DEFAULT.sigma_bar)
+    assert not qd.any()
+
+
+def _reference_held_step(clik_cfg: CLIKConfig, J: np.ndarray, v: np.ndarray, qa: np.ndarray, lo: np.ndarray,
+                         hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The hold-at-bounds rule of CLIK.step, written independently: solve eq. (6) for all joints; while a free joint
+    leaves [lo, hi], hold the one that overshoots by the largest factor (a bound of 0 toward the motion: infinite)
+    at its bound, delete the held joints' columns and qdot_a entries and solve again for the rest of v."""
+    n = J.shape[1]
+    held = np.zeros(n, dtype=bool)
+    qd, _ = _matrix_dls(J, v, qa, clik_cfg.k_bar, clik_cfg.sigma_bar, clik_cfg.null_projector)
+    for _ in range(n - 1):
+        over = ((qd > hi) | (qd < lo)) & ~held
+        if not over.any():
+            break
+        factor = np.full(n, -np.inf)
+        for i in np.flatnonzero(over):
+            bound = hi[i] if qd[i] > hi[i] else lo[i]
+            factor[i] = qd[i] / bound if qd[i] * bound > 0 else np.inf
+        i = int(np.argmax(factor))
+        held[i] = True
+        qd[i] = np.clip(qd[i], lo[i], hi[i])
+        keep = np.flatnonzero(~held)
+        sub, _ = _matrix_dls(J[:, keep], v - J[:, held] @ qd[held], qa[keep], clik_cfg.k_bar, clik_cfg.sigma_bar,
+                             clik_cfg.null_projector)
+        qd[keep] = sub
+    return qd, held
+
+
+@pytest.mark.parametrize("cfg", [DEFAULT, dataclasses.replace(DEFAULT, null_projector="damped")],
+                         ids=["exact", "damped"])
+@pytest.mark.parametrize("arm_name", ["james", "arm7"])
+def test_step_with_bounds_is_the_hold_and_resolve_rule_for_any_number_of_joints(arm_name, cfg):
+    """Random postures, references and tight random intervals (some joints allowed no motion at all): CLIK.step
+    with bounds equals the independent formulation above to 1e-12, joints held and all."""
+    kin, q_min, q_max = (KIN, Q_MIN, Q_MAX) if arm_name == "james" else (ARM7, ARM7.q_min, ARM7.q_max)
+    n = len(q_min)
+    rng = np.random.default_rng(9)
+    clik = CLIK(cfg, q_min, q_max)
+    kp, held_counts = cfg.ke * cfg.tau_e, set()
+    for _ in range(400):
+        q = rng.uniform(q_min, q_max)
+        x, J = kin.fk_jac(q)
+        x_ref = x + rng.normal(0.0, 0.03, 3)
+        width = rng.choice([0.1, 0.5, 5.0])
+        lo, hi = -rng.uniform(0.0, width, n), rng.uniform(0.0, width, n)
+        lo[rng.random(n) < 0.1] = 0.0
+        hi[rng.random(n) < 0.1] = 0.0
+        clik.reset()
+        got = clik.step(x_ref, ZERO3, x, J, q, 0.01, True, (lo, hi))
+        qa = limit_avoidance_velocity(q, q_min, q_max, cfg.null_gain)
+        want, held = _reference_held_step(cfg, J, kp * (x_ref - x), qa, lo, hi)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * (1.0 + np.abs(want).max()))
+        np.testing.assert_array_equal(clik.last_held, held)
+        held_counts.add(int(held.sum()))
+    assert {0, 1, 2} <= held_counts  # free, one and several joints held all ran
+
+
+def test_a_seven_joint_clik_tracks_a_reference_with_the_null_space_pulling_to_mid_range():
+    goal = ARM7.fk(ARM7_START + np.radians([10.0, -15.0, 10.0, 20.0, -10.0, 5.0, 5.0]))
+    tr = closed_loop(lambda t: (goal, ZERO3), 15.0, kin=ARM7, q0=ARM7_START, q_min=ARM7.q_min, q_max=ARM7.q_max)
+    err = np.linalg.norm(tr.x - goal, axis=1)
+    assert np.max(err[-500:]) < 1e-3
+    assert np.all(np.abs(tr.qdot) <= QD_MAX * (1 + 1e-12))
+    assert np.all((tr.q >= ARM7.q_min - 1e-12) & (tr.q <= ARM7.q_max + 1e-12))
+    # the redundancy is used to stay nearer mid-range (Liégeois' w larger) than without the null-space term
+    plain = closed_loop(lambda t: (goal, ZERO3), 15.0, kin=ARM7, q0=ARM7_START, q_min=ARM7.q_min, q_max=ARM7.q_max,
+                        cfg=dataclasses.replace(DEFAULT, null_gain=0.0))
+    assert np.max(np.linalg.norm(plain.x - goal, axis=1)[-500:]) < 1e-3
+
+    def w(q: np.ndarray) -> float:
+        return -float(np.sum(((q - 0.5 * (ARM7.q_min + ARM7.q_max)) / (ARM7.q_max - ARM7.q_min)) ** 2)) / 14.0
+
+    assert w(tr.q[-1]) > w(plain.q[-1])
+    # holding the hand still in a posture near the limits, the null-space term alone moves the joints toward
+    # mid-range without moving the hand
+    q0 = ARM7.q_min + 0.85 * (ARM7.q_max - ARM7.q_min)
+    still = ARM7.fk(q0)
+    hold = closed_loop(lambda t: (still, ZERO3), 10.0, kin=ARM7, q0=q0, q_min=ARM7.q_min, q_max=ARM7.q_max)
+    assert np.max(np.linalg.norm(hold.x - still, axis=1)) < 1e-3
+    assert w(hold.q[-1]) > 0.5 * w(q0)
+
+
+# ------------------------------------------------------------------------------------------------------------
 # the PI regulator's state
 
 
@@ -220,6 +370,7 @@ def test_pi_terms_and_integral_with_anti_windup():
     np.testing.assert_array_equal(clik.integral, ZERO3)
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # numpy reports the overflow it turns into inf/NaN
 def test_non_finite_inputs_do_not_raise_or_poison_the_integral():
     clik = CLIK(DEFAULT, Q_MIN, Q_MAX)
     x, J = KIN.fk_jac(Q_START)
@@ -247,7 +398,7 @@ def test_a_joint_held_at_its_bound_leaves_the_others_to_realize_v():
     lo[i] = hi[i] = 0.0  # joint i may not move at all
     clik.reset()
     held = clik.step(x + e, ZERO3, x, J, q, 0.01, False, (lo, hi)).copy()
-    assert free[i] != 0.0 and held[i] == 0.0 and clik.last_fixed == 1 << i
+    assert free[i] != 0.0 and held[i] == 0.0 and clik.last_held.tolist() == [j == i for j in range(4)]
     np.testing.assert_allclose(J @ held, cfg.ke * cfg.tau_e * e, rtol=1e-9)  # and still give the hand motion
 
 
@@ -361,6 +512,85 @@ def test_unreachable_reference_settles_at_the_nearest_reachable_point_without_os
     assert np.max(np.diff(dist)) < 1e-7  # never moves away from the target: no oscillation
     assert np.linalg.norm(tr.x[-1] - tr.x[-100]) < 1e-4  # settled (last second)
     assert np.all(tr.integral == 0.0)  # |e| never entered the integration zone: no windup
+
+
+def _bounded_solve(kin, q_min: np.ndarray, q_max: np.ndarray, target: np.ndarray, q0: np.ndarray):
+    """Bounded least squares min |fk(q) − target|² over the joint box from q0 (scipy's trust-region reflective)."""
+    return least_squares(lambda q: kin.fk(q) - target, np.clip(q0, q_min, q_max), jac=lambda q: kin.fk_jac(q)[1],
+                         bounds=(q_min, q_max), xtol=1e-15, ftol=1e-15, gtol=1e-15)
+
+
+def _just_outside(kin, q_min: np.ndarray, q_max: np.ndarray, q_start: np.ndarray, direction: np.ndarray,
+                  beyond_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Walk the hand from fk(q_start) along ``direction`` in 1 cm steps, following each point with a bounded
+    least-squares solve warm-started from the last one, until it is out of reach (> 0.1 mm away). Returns the
+    posture 3 cm before that point (where the arm would be when the target moves out) and the target
+    ``beyond_m`` past it."""
+    u = direction / np.linalg.norm(direction)
+    x0, q, postures = kin.fk(q_start), q_start.copy(), []
+    for k in range(1, 200):
+        res = _bounded_solve(kin, q_min, q_max, x0 + 0.01 * k * u, q)
+        if math.sqrt(2.0 * res.cost) > 1e-4:
+            return postures[-3], x0 + (0.01 * k + beyond_m) * u
+        q = res.x
+        postures.append(q)
+    raise AssertionError("the ray never left the workspace")
+
+
+def _global_nearest(kin, q_min: np.ndarray, q_max: np.ndarray, target: np.ndarray,
+                    q_extra: np.ndarray) -> tuple[np.ndarray, float]:
+    """The nearest reachable point: the best of bounded least-squares solves from q_extra and 16 fixed postures."""
+    starts = [q_extra, *np.random.default_rng(0).uniform(q_min, q_max, (16, len(q_min)))]
+    best = min((_bounded_solve(kin, q_min, q_max, target, q) for q in starts), key=lambda r: r.cost)
+    return kin.fk(best.x), math.sqrt(2.0 * best.cost)
+
+
+AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
+# Rays along the six axes from each arm's start posture. In the directions left out the nearest reachable point
+# lies on another branch of postures (the shoulder turned the other way), which a local method cannot cross to:
+# test_a_target_whose_nearest_point_is_on_another_branch_settles_at_a_local_minimum.
+JUST_OUTSIDE = [("james", d) for d in ("+x", "-x", "-y", "-z")] + [("arm7", d) for d in ("+x", "-x", "+y", "-y",
+                                                                                         "-z")]
+OTHER_BRANCH = [("james", "+z"), ("arm7", "+z")]
+
+
+def _outside_case(arm_name: str, direction: str):
+    kin, q_min, q_max, q_start = ((KIN, Q_MIN, Q_MAX, Q_START) if arm_name == "james"
+                                  else (ARM7, ARM7.q_min, ARM7.q_max, ARM7_START))
+    u = np.array(AXES[direction], dtype=float)
+    q0, target = _just_outside(kin, q_min, q_max, q_start, u, 0.03)
+    x_near, d_near = _global_nearest(kin, q_min, q_max, target, q0)
+    for _ in range(10):  # out of this posture's reach, but another one may reach it: further out until none does
+        if d_near > 0.005:
+            break
+        target = target + 0.01 * u
+        x_near, d_near = _global_nearest(kin, q_min, q_max, target, q0)
+    assert 0.005 < d_near < 0.05  # just outside: millimetres to a few centimetres
+    tr = closed_loop(_static(target), 40.0, kin=kin, q0=q0, q_min=q_min, q_max=q_max)
+    dist = np.linalg.norm(tr.x - target, axis=1)
+    assert np.max(np.diff(dist)) < 1e-6  # never moves away from the target (m per tick)
+    assert np.linalg.norm(tr.x[-1] - tr.x[-100]) < 1e-4  # settled (last second)
+    return kin, q_min, q_max, target, tr, x_near
+
+
+@pytest.mark.parametrize(("arm_name", "direction"), JUST_OUTSIDE)
+def test_a_target_just_outside_the_limits_ends_at_the_nearest_reachable_point(arm_name, direction):
+    """The arm near the edge of its reach (the hand walked out along a ray from the start posture), the target
+    3 cm beyond it (or farther, until no posture reaches it): the hand approaches without ever moving away and ends
+    within 2 mm of the nearest reachable point (a bounded multi-start solve)."""
+    *_, tr, x_near = _outside_case(arm_name, direction)
+    assert np.linalg.norm(tr.x[-1] - x_near) < 2e-3  # (so also at most 2 mm farther from the target)
+
+
+@pytest.mark.parametrize(("arm_name", "direction"), OTHER_BRANCH)
+def test_a_target_whose_nearest_point_is_on_another_branch_settles_at_a_local_minimum(arm_name, direction):
+    """The CLIK is a local method (docs/clik.md): where the nearest reachable point needs the shoulder on another
+    branch it settles, without oscillating, near a local minimum: a bounded solve from its final posture gains less
+    than 0.5 mm, and the global nearest point is centimetres away."""
+    kin, q_min, q_max, target, tr, x_near = _outside_case(arm_name, direction)
+    local = _bounded_solve(kin, q_min, q_max, target, tr.q[-1])
+    assert np.linalg.norm(tr.x[-1] - target) - math.sqrt(2.0 * local.cost) < 5e-4
+    assert np.linalg.norm(tr.x[-1] - x_near) > 0.01
 
 
 def test_after_an_unreachable_reference_a_reachable_one_is_reached_without_windup():

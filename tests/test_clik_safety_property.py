@@ -6,6 +6,7 @@ import math
 import random
 
 import numpy as np
+import pytest
 from clik_helpers import Q_MAX, Q_MIN, QD_MAX, arm
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -98,6 +99,7 @@ def test_chain_commands_are_finite_saturated_and_inside_the_limits(case):
 bad_float = st.sampled_from([math.nan, math.inf, -math.inf])
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # numpy reports the inf/NaN arithmetic it propagates
 @settings(max_examples=1_000, deadline=None, database=None)
 @given(case=cases, where=st.sampled_from(["q", "x_ref", "x", "J", "cmd", "dt"]), bad=bad_float)
 def test_non_finite_input_stops_the_arm_and_never_raises(case, where, bad):

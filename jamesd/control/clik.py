@@ -1,39 +1,40 @@
 """Closed-loop inverse kinematics, paper section IV: DLS inverse, adaptive damping, null space, PI regulator.
 
 One tick turns the Cartesian reference (x*, x*dot) and the measured hand position x, Jacobian J and joint angles
-q into a joint-velocity command (all SI: m, m/s, rad, rad/s, s):
+q into a joint-velocity command (all SI: m, m/s, rad, rad/s, s), for any number of joints n (the length of the
+joint limits) and a 3-D task, so J is 3×n:
 
 * eq. (10), PI regulator on e = x* − x:   v = x*dot + K_e·τ_e·e + K_e·∫e dt
-* eq. (6),  DLS inverse + null space:     qdot* = Jᵀ (J Jᵀ + k² I)⁻¹ v + (I − J⁺J) qdot_a
+* eq. (6),  DLS inverse + null space:     qdot* = Jᵀ (J Jᵀ + k² I)⁻¹ v + P_N qdot_a
 * eq. (7),  adaptive damping:             k² = 0 if σ_min > σ̄, else (1 − (σ_min/σ̄)²)·k̄
 * qdot_a: gradient of Liégeois' joint-range distance w(q) = −(1/2n) Σ ((q_i − q̄_i)/(q_max,i − q_min,i))²,
   which pulls every joint toward the middle of its range without moving the hand.
 
+Everything comes from one SVD of J = U Σ Vᵀ: σ_min is its third singular value (0 with fewer than 3 joints), the
+DLS inverse is V diag(σ/(σ² + k²)) Uᵀ, and the exact null-space projector P_N = I − J⁺J = V_N V_Nᵀ with V_N the
+n − 3 right singular vectors beyond the rank (none, no null motion, while det(J Jᵀ) = Π σ² < 1e-24: the rank
+is numerically deficient). ``null_projector = "damped"`` uses the paper's literal P_N = I − J_DLS J instead,
+which with k² > 0 is not a projector and leaks qdot_a into the hand motion (see docs/clik.md).
+
 With the safety layer's per-joint velocity intervals (``bounds``), a joint whose solution would be clamped by its
 limit is held at its bound and the others are solved again for the rest of v (docs/clik.md).
-
-The arm has 4 joints and a 3-D task, so J is 3×4 and its null space is one-dimensional wherever J has full rank.
-By default the null-space term uses the exact projector onto ker J (the generalized cross product of J's rows, in
-closed form); ``null_projector = "damped"`` uses the paper's literal I − J_DLS J, which with k² > 0 is not a
-projector and leaks qdot_a into the hand motion (see docs/clik.md for the measured difference).
-
-The hot path works on Python floats: the smallest singular value comes from the closed-form eigenvalues of the
-symmetric 3×3 J Jᵀ and the damped 3×3 system is solved by its adjugate, which costs a few µs where a 3×4
-``numpy.linalg.svd`` costs more than the whole step. Nothing is allocated per tick except the float temporaries.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 
 import numpy as np
 
 from jamesd.config import CLIKConfig
+from jamesd.control.safety import check_joint_limits
 
-_TWO_PI_3 = 2.0 * math.pi / 3.0
-# Below this |n|² = det(J Jᵀ) (m⁶/rad⁶) the rank-3 null direction is numerically undefined: no null motion.
+TASK_DIM = 3  # the hand position x (m)
+# Below this det(J Jᵀ) = Π σ_i² (m⁶/rad⁶) the rank of J is numerically deficient: no null motion.
 _NULL_DET_MIN = 1e-24
+_SIGMA_OVERFLOW = math.sqrt(sys.float_info.max)  # a singular value whose square overflows (m/rad)
 
 NULL_PROJECTORS = ("exact", "damped")
 
@@ -46,161 +47,114 @@ def adaptive_damping(sigma_min: float, k_bar: float, sigma_bar: float) -> float:
     return (1.0 - r * r) * k_bar
 
 
-def _gram_lambda_min(g00: float, g11: float, g22: float, g01: float, g02: float, g12: float) -> float:
-    """Smallest eigenvalue of the symmetric 3×3 matrix G (closed form, trigonometric solution of the cubic)."""
-    off = g01 * g01 + g02 * g02 + g12 * g12
-    m = (g00 + g11 + g22) / 3.0
-    d0 = g00 - m
-    d1 = g11 - m
-    d2 = g22 - m
-    p2 = d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * off
-    if not p2 > 0.0:  # G = m·I (or NaN: then m is NaN too)
-        return m
-    p = math.sqrt(p2 / 6.0)
-    p3 = p * p * p
-    if not p3 > 0.0:  # p2 so small that p³ underflows: G is m·I to machine precision
-        return m
-    det_b = (d0 * (d1 * d2 - g12 * g12) - g01 * (g01 * d2 - g12 * g02) + g02 * (g01 * g12 - d1 * g02)) / p3
-    r = 0.5 * det_b
-    if r > 1.0:
-        r = 1.0
-    elif r < -1.0:
-        r = -1.0
-    return m + 2.0 * p * math.cos(math.acos(r) / 3.0 + _TWO_PI_3)
-
-
-def _dls_core(J: Sequence[Sequence[float]], v0: float, v1: float, v2: float, qa: Sequence[float],
-              k_bar: float, sigma_bar: float, exact_null: bool) -> tuple[float, float, float, float, float, float]:
-    """Eq. (6)+(7) on floats. Returns (qdot0..qdot3 [rad/s], k² [m²/rad²], σ_min [m/rad]); NaN on bad input."""
-    (a0, a1, a2, a3), (b0, b1, b2, b3), (c0, c1, c2, c3) = J
-    p0, p1, p2, p3 = qa
-    g00 = a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3
-    g11 = b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3
-    g22 = c0 * c0 + c1 * c1 + c2 * c2 + c3 * c3
-    g01 = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
-    g02 = a0 * c0 + a1 * c1 + a2 * c2 + a3 * c3
-    g12 = b0 * c0 + b1 * c1 + b2 * c2 + b3 * c3
-    lam = _gram_lambda_min(g00, g11, g22, g01, g02, g12)
-    sigma_min = math.sqrt(lam) if lam > 0.0 else (0.0 if lam <= 0.0 else math.nan)
-    if sigma_min > sigma_bar:  # eq. (7), adaptive_damping() inlined (a call costs as much as the formula)
-        k2 = 0.0
-    elif sigma_min == sigma_min:
-        r = sigma_min / sigma_bar
-        k2 = (1.0 - r * r) * k_bar
-    else:
-        k2 = math.nan
-    h00 = g00 + k2
-    h11 = g11 + k2
-    h22 = g22 + k2
-    # Right-hand side: v for the exact projector; v − J qdot_a for the damped one, since then
-    # qdot = Jᵀ A⁻¹ v + qdot_a − Jᵀ A⁻¹ J qdot_a = Jᵀ A⁻¹ (v − J qdot_a) + qdot_a  (A = J Jᵀ + k² I).
-    if exact_null:
-        r0, r1, r2 = v0, v1, v2
-    else:
-        r0 = v0 - (a0 * p0 + a1 * p1 + a2 * p2 + a3 * p3)
-        r1 = v1 - (b0 * p0 + b1 * p1 + b2 * p2 + b3 * p3)
-        r2 = v2 - (c0 * p0 + c1 * p1 + c2 * p2 + c3 * p3)
-    m00 = h11 * h22 - g12 * g12
-    m01 = g02 * g12 - g01 * h22
-    m02 = g01 * g12 - g02 * h11
-    m11 = h00 * h22 - g02 * g02
-    m12 = g01 * g02 - h00 * g12
-    m22 = h00 * h11 - g01 * g01
-    det = h00 * m00 + g01 * m01 + g02 * m02
-    if not det > 0.0:  # A is positive definite for finite J (k̄ > 0); only NaN/overflow lands here
-        nan = math.nan
-        return nan, nan, nan, nan, k2, sigma_min
-    inv = 1.0 / det
-    y0 = (m00 * r0 + m01 * r1 + m02 * r2) * inv
-    y1 = (m01 * r0 + m11 * r1 + m12 * r2) * inv
-    y2 = (m02 * r0 + m12 * r1 + m22 * r2) * inv
-    q0 = a0 * y0 + b0 * y1 + c0 * y2
-    q1 = a1 * y0 + b1 * y1 + c1 * y2
-    q2 = a2 * y0 + b2 * y1 + c2 * y2
-    q3 = a3 * y0 + b3 * y1 + c3 * y2
-    if exact_null:
-        # ker J is spanned by the generalized cross product n of J's rows: n_i = (−1)^i det(J without column i),
-        # |n|² = det(J Jᵀ). (I − J⁺J) qdot_a = n (n·qdot_a)/|n|².
-        # (the six 2×2 minors of the last two rows, d_ij = b_i c_j − b_j c_i, each computed once)
-        d23 = b2 * c3 - b3 * c2
-        d13 = b1 * c3 - b3 * c1
-        d12 = b1 * c2 - b2 * c1
-        d03 = b0 * c3 - b3 * c0
-        d02 = b0 * c2 - b2 * c0
-        d01 = b0 * c1 - b1 * c0
-        n0 = a1 * d23 - a2 * d13 + a3 * d12
-        n1 = -(a0 * d23 - a2 * d03 + a3 * d02)
-        n2 = a0 * d13 - a1 * d03 + a3 * d01
-        n3 = -(a0 * d12 - a1 * d02 + a2 * d01)
-        nn = n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3
-        if nn > _NULL_DET_MIN:
-            f = (n0 * p0 + n1 * p1 + n2 * p2 + n3 * p3) / nn
-            q0 += f * n0
-            q1 += f * n1
-            q2 += f * n2
-            q3 += f * n3
-    else:
-        q0 += p0
-        q1 += p1
-        q2 += p2
-        q3 += p3
-    return q0, q1, q2, q3, k2, sigma_min
+def _sigma_min(S: np.ndarray) -> float:
+    """σ_min (m/rad) from the singular values of a 3×n J: the third one, 0 when n < 3 (J Jᵀ is then singular)."""
+    return float(S[TASK_DIM - 1]) if S.shape[0] == TASK_DIM else 0.0
 
 
 def jacobian_sigma_min(J: np.ndarray) -> float:
-    """Smallest singular value σ_min (m/rad) of a 3×4 Jacobian, from the eigenvalues of J Jᵀ."""
-    (a0, a1, a2, a3), (b0, b1, b2, b3), (c0, c1, c2, c3) = np.asarray(J, dtype=float).tolist()
-    lam = _gram_lambda_min(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3, b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3,
-                           c0 * c0 + c1 * c1 + c2 * c2 + c3 * c3, a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3,
-                           a0 * c0 + a1 * c1 + a2 * c2 + a3 * c3, b0 * c0 + b1 * c1 + b2 * c2 + b3 * c3)
-    return math.sqrt(lam) if lam > 0.0 else 0.0
+    """Smallest singular value σ_min (m/rad) of a 3×n Jacobian, i.e. √λ_min(J Jᵀ); NaN if J is not finite."""
+    J = np.asarray(J, dtype=float)
+    if not np.all(np.isfinite(J)):
+        return math.nan
+    return _sigma_min(np.linalg.svd(J, compute_uv=False))
+
+
+def _dls_solve(J: np.ndarray, v: np.ndarray, qdot_a: np.ndarray, k_bar: float, sigma_bar: float, exact_null: bool,
+               out: np.ndarray) -> tuple[float, float]:
+    """Eq. (6) with eq. (7) for a 3×m J, written into ``out`` [m]; returns (k² m²/rad², σ_min m/rad).
+
+    A non-finite J, or one whose J Jᵀ overflows, gives NaN everywhere (the SVD would raise on it); a non-finite
+    v or qdot_a gives a non-finite command.
+    """
+    if not np.all(np.isfinite(J)):
+        out.fill(math.nan)
+        return math.nan, math.nan
+    U, S, Vt = np.linalg.svd(J)  # U [3, 3], S [r], Vt [m, m], r = min(3, m)
+    if not S[0] < _SIGMA_OVERFLOW:  # J Jᵀ overflows
+        out.fill(math.nan)
+        return math.nan, math.nan
+    r = S.shape[0]
+    sigma_min = _sigma_min(S)
+    k2 = adaptive_damping(sigma_min, k_bar, sigma_bar)
+    # Right-hand side: v for the exact projector; v − J qdot_a for the damped one, since then
+    # qdot = J_DLS v + (I − J_DLS J) qdot_a = J_DLS (v − J qdot_a) + qdot_a.
+    rhs = v if exact_null else v - J @ qdot_a
+    # J_DLS rhs = Jᵀ (J Jᵀ + k² I)⁻¹ rhs = V diag(σ/(σ² + k²)) Uᵀ rhs (k² > 0 wherever a σ can be 0)
+    np.dot(Vt[:r].T, S / (S * S + k2) * (U[:, :r].T @ rhs), out=out)
+    if not exact_null:
+        out += qdot_a
+    elif r == TASK_DIM and float(np.prod(S * S)) > _NULL_DET_MIN:
+        null = Vt[TASK_DIM:]  # orthonormal basis of ker J [m − 3, m]: P_N = I − J⁺J = nullᵀ null
+        out += null.T @ (null @ qdot_a)
+    return k2, sigma_min
 
 
 def dls_velocity(J: np.ndarray, v: np.ndarray, qdot_a: np.ndarray, k_bar: float, sigma_bar: float,
                  null_projector: str = "exact") -> tuple[np.ndarray, float, float]:
-    """Eq. (6) with eq. (7) as a plain function (not the hot path).
+    """Eq. (6) with eq. (7) as a plain function (what :meth:`CLIK.step` solves, without the PI and the bounds).
 
     Args:
-        J: 3×4 hand Jacobian (m/rad).
+        J: 3×n hand Jacobian (m/rad).
         v: Cartesian velocity command [3] (m/s).
-        qdot_a: joint velocity [4] (rad/s) to project into the null space of J.
+        qdot_a: joint velocity [n] (rad/s) to project into the null space of J.
         k_bar, sigma_bar: eq. (7) parameters k̄ (m²/rad²) and σ̄ (m/rad).
         null_projector: ``exact`` (onto ker J) or ``damped`` (the paper's I − J_DLS J).
 
     Returns:
-        (qdot* [4] rad/s, k² m²/rad², σ_min m/rad).
+        (qdot* [n] rad/s, a new array; k² m²/rad²; σ_min m/rad).
     """
     if null_projector not in NULL_PROJECTORS:
         raise ValueError(f"null_projector must be one of {NULL_PROJECTORS}, not {null_projector!r}")
-    Jl = np.asarray(J, dtype=float).reshape(3, 4).tolist()
-    v0, v1, v2 = np.asarray(v, dtype=float).reshape(3).tolist()
-    qa = np.asarray(qdot_a, dtype=float).reshape(4).tolist()
-    *qd, k2, smin = _dls_core(Jl, v0, v1, v2, qa, k_bar, sigma_bar, null_projector == "exact")
-    return np.array(qd), k2, smin
+    J = np.asarray(J, dtype=float)
+    out = np.zeros(J.shape[1])
+    k2, smin = _dls_solve(J, np.asarray(v, dtype=float), np.asarray(qdot_a, dtype=float), k_bar, sigma_bar,
+                          null_projector == "exact", out)
+    return out, k2, smin
 
 
 def limit_avoidance_weights(q_min: np.ndarray, q_max: np.ndarray) -> np.ndarray:
-    """Per-joint weights s_i = (Δ̄/Δ_i)² of Liégeois' w(q), Δ_i = q_max,i − q_min,i (Δ̄ their mean).
+    """Per-joint weights s_i = (Δ̄/Δ_i)² of Liégeois' w(q), Δ_i = q_max,i − q_min,i (rad, Δ̄ their mean) [n].
 
     qdot_a = −gain·s ⊙ (q − q̄) = gain·n·Δ̄²·∇w(q): the gradient of w scaled so that ``gain`` is in 1/s and a
     joint of average range is pulled toward mid-range at rate ``gain``; narrower joints are pulled harder.
     """
-    span = np.asarray(q_max, dtype=float) - np.asarray(q_min, dtype=float)
-    if span.shape != (4,) or not np.all(np.isfinite(span)) or not np.all(span > 0):
-        raise ValueError("joint limits must be 4 finite ranges with q_min < q_max (rad)")
+    lo = np.asarray(q_min, dtype=float)
+    hi = np.asarray(q_max, dtype=float)
+    if lo.ndim != 1 or lo.shape != hi.shape or lo.size == 0:
+        raise ValueError("joint limits must be n finite ranges with q_min < q_max (rad)")
+    span = hi - lo
+    if not np.all(np.isfinite(span)) or not np.all(span > 0):
+        raise ValueError("joint limits must be n finite ranges with q_min < q_max (rad)")
     return (span.mean() / span) ** 2
 
 
 def limit_avoidance_velocity(q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray, gain: float) -> np.ndarray:
-    """qdot_a [4] (rad/s): gradient ascent on Liégeois' joint-range distance w(q), see limit_avoidance_weights."""
+    """qdot_a [n] (rad/s): gradient ascent on Liégeois' joint-range distance w(q), see limit_avoidance_weights."""
     q_mid = 0.5 * (np.asarray(q_min, dtype=float) + np.asarray(q_max, dtype=float))
     return -gain * limit_avoidance_weights(q_min, q_max) * (np.asarray(q, dtype=float) - q_mid)
+
+
+def _worst_violation(qdot: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray) -> int:
+    """The free joint whose solution overshoots its interval by the largest factor, -1 if none does (NaN: none).
+
+    The factor is qdot_i / bound_i; a bound of 0 (or of the wrong sign) toward the motion counts as infinite. Ties
+    go to the lowest index.
+    """
+    worst, worst_ratio = -1, -math.inf
+    for i in np.flatnonzero(((qdot > hi) | (qdot < lo)) & ~held).tolist():
+        c = float(qdot[i])
+        bound = float(hi[i] if c > hi[i] else lo[i])
+        ratio = c / bound if (bound > 0.0 if c > hi[i] else bound < 0.0) else math.inf
+        if ratio > worst_ratio:
+            worst, worst_ratio = i, ratio
+    return worst
 
 
 class CLIK:
     """The CLIK controller of paper section IV with its PI state (one instance per arm; not thread-safe).
 
-    Per tick::
+    Built and validated once (gains, limits); per call it only computes. Per tick::
 
         bounds = safety.bounds(q, dt_hold)
         qdot = clik.step(x_ref, xd_ref, x, J, q, dt, saturated, bounds)
@@ -212,11 +166,12 @@ class CLIK:
     call: copy it to keep it.
 
     Telemetry after each step: ``last_k2`` (m²/rad²), ``last_sigma_min`` (m/rad), ``last_error_norm`` (m),
-    ``last_fixed`` (bit mask of joints held at their bound), ``integral`` (m·s, a copy).
+    ``last_held`` (per joint, held at its bound [n] bool; this object's buffer), ``integral`` (m·s, a copy).
     """
 
-    def __init__(self, cfg: CLIKConfig, q_min: Sequence[float], q_max: Sequence[float]) -> None:
-        """Build from the CLIK configuration and the joint limits (rad, model convention, 4 each)."""
+    def __init__(self, cfg: CLIKConfig, q_min: Sequence[float] | np.ndarray,
+                 q_max: Sequence[float] | np.ndarray) -> None:
+        """Build from the CLIK configuration and the joint limits (rad, model convention, n each)."""
         if cfg.null_projector not in NULL_PROJECTORS:
             raise ValueError(f"clik.null_projector must be one of {NULL_PROJECTORS}, not {cfg.null_projector!r}")
         for name in ("k_bar", "sigma_bar", "ke", "tau_e", "integral_limit_m", "integral_zone_m"):
@@ -224,148 +179,95 @@ class CLIK:
                 raise ValueError(f"clik.{name} must be > 0")
         if not cfg.null_gain >= 0:
             raise ValueError("clik.null_gain must be >= 0")
-        lo = np.asarray(q_min, dtype=float)
-        hi = np.asarray(q_max, dtype=float)
-        weights = limit_avoidance_weights(lo, hi)
+        weights = limit_avoidance_weights(q_min, q_max)
+        lo, hi = check_joint_limits(q_min, q_max)
+        n = lo.shape[0]
         self.cfg = cfg
-        self._kp = cfg.ke * cfg.tau_e  # proportional gain K_e·τ_e (1/s)
-        self._ki = cfg.ke  # integral gain K_e (1/s²)
-        self._ilim = cfg.integral_limit_m
-        self._zone2 = cfg.integral_zone_m**2
-        self._k_bar = cfg.k_bar
-        self._sigma_bar = cfg.sigma_bar
+        self.n_joints = n
+        self._kp = cfg.ke * cfg.tau_e  # proportional gain K_p = K_e·τ_e (1/s)
+        self._ki = cfg.ke  # integral gain K_i = K_e (1/s²)
         self._exact_null = cfg.null_projector == "exact"
-        self._q_mid = (0.5 * (lo + hi)).tolist()
-        self._null_w = (cfg.null_gain * weights).tolist()  # gain·s_i (1/s)
-        self._qdot = np.zeros(4)
-        self._z0 = self._z1 = self._z2 = 0.0  # ∫e dt (m·s)
+        self._q_mid = 0.5 * (lo + hi)  # q̄ (rad)
+        self._neg_null_w = -cfg.null_gain * weights  # −gain·s_i (1/s): qdot_a = −gain·s ⊙ (q − q̄)
+        # per-tick buffers
+        self._e = np.zeros(TASK_DIM)  # e = x* − x (m)
+        self._v = np.zeros(TASK_DIM)  # v of eq. (10) (m/s)
+        self._z = np.zeros(TASK_DIM)  # ∫e dt (m·s)
+        self._tmp = np.zeros(TASK_DIM)
+        self._qa = np.zeros(n)  # qdot_a (rad/s)
+        self._qdot = np.zeros(n)  # the command (rad/s), returned by step
+        self.last_held = np.zeros(n, dtype=bool)
         self.last_k2 = 0.0
         self.last_sigma_min = 0.0
-        self._err2 = 0.0  # |e|² of the last step (m²); last_error_norm is its square root, taken when read
-        self.last_fixed = 0  # bit mask of the joints held at their velocity bound in the last step
+        self.last_error_norm = 0.0
 
     def reset(self) -> None:
         """Forget the integral (e.g. when the reference is re-synchronised to the hand)."""
-        self._z0 = self._z1 = self._z2 = 0.0
-
-    @property
-    def last_error_norm(self) -> float:
-        """|x* − x| of the last step (m)."""
-        return math.sqrt(self._err2)
+        self._z.fill(0.0)
 
     @property
     def integral(self) -> np.ndarray:
         """The regulator's ∫e dt [3] (m·s), a copy."""
-        return np.array((self._z0, self._z1, self._z2))
+        return self._z.copy()
 
     def step(self, x_ref: np.ndarray, xd_ref: np.ndarray, x: np.ndarray, J: np.ndarray, q: np.ndarray,
              dt: float, saturated: bool = False,
-             bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> np.ndarray:
-        """One CLIK tick: joint-velocity command qdot* [4] (rad/s).
+             bounds: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """One CLIK tick: joint-velocity command qdot* [n] (rad/s), this object's buffer.
 
         Args:
             x_ref: Cartesian reference x* [3] (m).
             xd_ref: its velocity x*dot [3] (m/s), the feed-forward term.
             x: measured hand position [3] (m).
-            J: hand Jacobian at q, 3×4 (m/rad).
-            q: measured joint angles [4] (rad), for the null-space term.
+            J: hand Jacobian at q, 3×n (m/rad).
+            q: measured joint angles [n] (rad), for the null-space term.
             dt: loop period (s), the integration step of ∫e dt.
             saturated: the safety layer saturated or clamped the previous command: hold the integral.
-            bounds: optional per-joint velocity intervals (lo [4], hi [4], rad/s), ``SafetyLayer.bounds(q, dt)``.
+            bounds: optional per-joint velocity intervals (lo [n], hi [n], rad/s), ``SafetyLayer.bounds(q, dt)``.
                 A joint whose solution leaves its interval is held at the bound and eq. (6) is solved again for
-                the others with the rest of v (its Jacobian column removed), so that a joint stopped by its
-                limit does not also stop the hand: with an unreachable reference the arm settles where the
-                remaining joints cannot reduce the error (the nearest reachable point).
+                the others with the rest of v (its Jacobian column removed, null-space motion only among the
+                free joints), one joint at a time, up to n − 1 joints, so that a joint stopped by its limit does
+                not also stop the hand: with an unreachable reference the arm settles where the remaining joints
+                cannot reduce the error (the nearest reachable point).
 
-        Non-finite inputs give a non-finite command (the safety layer turns it into a zero command and a fault);
-        the integral only ever absorbs finite errors.
+        Shapes are not checked per call. Non-finite inputs give a non-finite command (the safety layer turns it
+        into a zero command and a fault), never an exception; the integral only ever absorbs finite errors.
         """
+        e = np.subtract(x_ref, x, out=self._e)
+        v = np.multiply(e, self._kp, out=self._v)
+        v += xd_ref
+        v += np.multiply(self._z, self._ki, out=self._tmp)
+        qa = np.subtract(q, self._q_mid, out=self._qa)
+        qa *= self._neg_null_w
         out = self._qdot
-        out[:] = self.step_floats(x_ref.tolist(), xd_ref.tolist(), x.tolist(), J.tolist(), q.tolist(), dt, saturated,
-                                  bounds)
+        held = self.last_held
+        held.fill(False)
+        self.last_k2, self.last_sigma_min = _dls_solve(J, v, qa, self.cfg.k_bar, self.cfg.sigma_bar,
+                                                       self._exact_null, out)
+        if bounds is not None:
+            self._hold_at_bounds(J, v, qa, np.asarray(bounds[0], dtype=float), np.asarray(bounds[1], dtype=float))
+        err2 = float(e @ e)
+        self.last_error_norm = math.sqrt(err2)
+        if not saturated and 0.0 < dt < math.inf and err2 < self.cfg.integral_zone_m**2:  # NaN fails these
+            z = self._z
+            z += np.multiply(e, dt, out=self._tmp)
+            lim = self.cfg.integral_limit_m
+            np.clip(z, -lim, lim, out=z)
         return out
 
-    def step_floats(self, x_ref: Sequence[float], xd_ref: Sequence[float], x: Sequence[float],
-                    J: Sequence[Sequence[float]], q: Sequence[float], dt: float, saturated: bool = False,
-                    bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> tuple[float, float, float, float]:
-        """:meth:`step` on Python floats (the daemon's hot path, no numpy): the same arguments as float sequences
-        (``J`` as 3 rows of 4), returns qdot* (rad/s) as a tuple; the ``step`` buffer is not written."""
-        xr0, xr1, xr2 = x_ref
-        xd0, xd1, xd2 = xd_ref
-        x0, x1, x2 = x
-        e0 = xr0 - x0
-        e1 = xr1 - x1
-        e2 = xr2 - x2
-        kp = self._kp
-        ki = self._ki
-        v0 = xd0 + kp * e0 + ki * self._z0
-        v1 = xd1 + kp * e1 + ki * self._z1
-        v2 = xd2 + kp * e2 + ki * self._z2
-        m0, m1, m2, m3 = self._q_mid
-        w0, w1, w2, w3 = self._null_w
-        q0, q1, q2, q3 = q
-        qa = [-w0 * (q0 - m0), -w1 * (q1 - m1), -w2 * (q2 - m2), -w3 * (q3 - m3)]
-        Jl = J
-        qd0, qd1, qd2, qd3, k2, smin = _dls_core(Jl, v0, v1, v2, qa, self._k_bar, self._sigma_bar,
-                                                 self._exact_null)
-        fixed = 0
-        if bounds is not None:
-            lo, hi = bounds
-        if bounds is not None and not (lo[0] <= qd0 <= hi[0] and lo[1] <= qd1 <= hi[1]
-                                       and lo[2] <= qd2 <= hi[2] and lo[3] <= qd3 <= hi[3]):
-            qd = [qd0, qd1, qd2, qd3]
-            for _ in range(3):  # at most 3 joints held: then one is left to solve for
-                # hold the joint that overshoots its interval by the largest factor (one at a time: holding one
-                # changes what the others need)
-                worst = -1
-                worst_ratio = 1.0
-                for i in range(4):
-                    if fixed >> i & 1:
-                        continue
-                    c = qd[i]
-                    if c > hi[i]:
-                        ratio = c / hi[i] if hi[i] > 0.0 else math.inf
-                    elif c < lo[i]:
-                        ratio = c / lo[i] if lo[i] < 0.0 else math.inf
-                    else:
-                        continue
-                    if ratio > worst_ratio or worst < 0:
-                        worst, worst_ratio = i, ratio
-                if worst < 0:
-                    break
-                fixed |= 1 << worst
-                rows = [list(Jl[0]), list(Jl[1]), list(Jl[2])]
-                held = [0.0, 0.0, 0.0, 0.0]
-                for i in range(4):
-                    if fixed >> i & 1:
-                        # hold at the bound (pre-existing holds keep their value); remove the column
-                        held[i] = hi[i] if qd[i] > hi[i] else (lo[i] if qd[i] < lo[i] else qd[i])
-                        qd[i] = held[i]
-                        rows[0][i] = rows[1][i] = rows[2][i] = 0.0
-                        qa[i] = 0.0
-                r0 = v0 - sum(Jl[0][i] * held[i] for i in range(4))
-                r1 = v1 - sum(Jl[1][i] * held[i] for i in range(4))
-                r2 = v2 - sum(Jl[2][i] * held[i] for i in range(4))
-                *sol, k2, smin = _dls_core(rows, r0, r1, r2, qa, self._k_bar, self._sigma_bar, self._exact_null)
-                for i in range(4):
-                    if not fixed >> i & 1:
-                        qd[i] = sol[i]
-            qd0, qd1, qd2, qd3 = qd
-        self.last_k2 = k2
-        self.last_sigma_min = smin
-        self.last_fixed = fixed
-        err2 = self._err2 = e0 * e0 + e1 * e1 + e2 * e2
-        if not saturated and 0.0 < dt < math.inf and err2 < self._zone2:  # NaN fails the comparisons
-            lim = self._ilim
-            nlim = -lim
-            # min(lim, max(-lim, z)) as conditional expressions (the same picks, without two builtin calls)
-            z = self._z0 + e0 * dt
-            z = z if z > nlim else nlim
-            self._z0 = z if z < lim else lim
-            z = self._z1 + e1 * dt
-            z = z if z > nlim else nlim
-            self._z1 = z if z < lim else lim
-            z = self._z2 + e2 * dt
-            z = z if z > nlim else nlim
-            self._z2 = z if z < lim else lim
-        return qd0, qd1, qd2, qd3
+    def _hold_at_bounds(self, J: np.ndarray, v: np.ndarray, qa: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Hold the joints whose solution leaves [lo, hi] at their bound, one at a time, and re-solve the rest."""
+        out = self._qdot
+        held = self.last_held
+        for _ in range(self.n_joints - 1):  # at least one joint is left to solve for
+            i = _worst_violation(out, lo, hi, held)
+            if i < 0:
+                return
+            held[i] = True
+            out[i] = min(max(out[i], lo[i]), hi[i])  # at its bound; joints held before keep their value
+            free = ~held
+            rest = v - J[:, held] @ out[held]  # what the free joints must still realise (m/s)
+            solution = np.zeros(int(np.count_nonzero(free)))
+            self.last_k2, self.last_sigma_min = _dls_solve(J[:, free], rest, qa[free], self.cfg.k_bar,
+                                                           self.cfg.sigma_bar, self._exact_null, solution)
+            out[free] = solution
