@@ -8,14 +8,14 @@ Run from the repository root::
 
 Prints tables and writes every number to a JSON file (``--json``, default ``planner_benchmark.json``).
 
-* μ_0: median time of one forward pass of the first stage network (``jamesd.planner.network.Mu0.evaluate``, ξ
-  already in its input buffer, as the planner calls it), in blocks of 1000 held-out states, for each weights file
-  found (default ``weights/*.npz`` but the joint planner's ``joint_*.npz``); also ``mu0(x)`` with the copy of ξ in
-  and of u out.
+* μ_0: median time of one forward pass of the first stage network (``mu0 = net.mu0(); mu0(ξ)``, as the planner
+  calls it), in blocks of 1000 held-out states, for each weights file found (default ``weights/*.npz`` but the
+  joint planner's ``joint_*.npz``).
 * exact MPC step: the time to re-solve the FH problem for one state warm-started with the shifted previous plan
   (``jamesd.training.exact.ExactSolver``), median over closed-loop runs from held-out states; also the same step
   with scipy's general-purpose L-BFGS-B (``solve_lbfgsb``) for comparison. Ratio = MPC step / μ_0. "numpy floor":
-  the three numpy calls of a one-hidden-layer forward pass alone (same shapes, nothing else), timed the same way.
+  the three numpy calls a one-hidden-layer forward pass needs at least (same shapes, nothing else), timed the same
+  way.
 * gaps: ``jamesd.training.exact.certify`` of each weights file (FH chain vs exact FH optimum, RH closed loop vs
   exact MPC; mean, p95, max relative gap).
 * training: samples/s of a short timed run of the ERIM trainer (``jamesd.training.erim.train``).
@@ -53,44 +53,37 @@ def _unit(d: tuple[float, ...]) -> np.ndarray:
 # timings
 
 def time_mu0(net: Any, blocks: int = 31, calls: int = 1000) -> dict:
-    """Median µs of one μ_0 forward pass, as the planner calls it, on held-out states (block means of ``calls``).
+    """Median µs of one μ_0 forward pass ``mu0(ξ)`` (as the planner calls it) on held-out states.
 
-    The planner writes ξ into the network's input buffer and calls ``evaluate()``; a block times
-    ``xi[:6] = x; evaluate()`` over ``calls`` states and the same loop with the write alone, and the forward pass
-    is their difference (``median_us``). ``call_median_us`` is the convenience ``mu0(x)`` (copy in and out).
+    A block times ``mu0(x)`` over ``calls`` states and the same loop doing nothing; the forward pass is their
+    difference per call (``median_us`` over the blocks, ``min_us`` the fastest block).
     """
     mu0 = net.mu0()
     xs = list(sample_states(np.random.default_rng(1), calls, net.preset()))
-    buf, evaluate = mu0.xi[:NX], mu0.evaluate
     for x in xs[:100]:
         mu0(x)
-    forward, write_only, call = [], [], []
+    forward, loop_only = [], []
     for _ in range(blocks):
         t0 = time.perf_counter_ns()
         for x in xs:
-            buf[:] = x
-            evaluate()
-        t1 = time.perf_counter_ns()
-        for x in xs:
-            buf[:] = x
-        t2 = time.perf_counter_ns()
-        for x in xs:
             mu0(x)
-        t3 = time.perf_counter_ns()
+        t1 = time.perf_counter_ns()
+        for _x in xs:
+            pass
+        t2 = time.perf_counter_ns()
         forward.append((t1 - t0) / calls / 1e3)
-        write_only.append((t2 - t1) / calls / 1e3)
-        call.append((t3 - t2) / calls / 1e3)
-    per_call = np.asarray(forward) - np.asarray(write_only)
-    return {"median_us": float(np.median(per_call)), "min_us": float(np.min(per_call)),
-            "call_median_us": float(np.median(call)), "blocks": blocks, "calls_per_block": calls}
+        loop_only.append((t2 - t1) / calls / 1e3)
+    per_call = np.asarray(forward) - np.asarray(loop_only)
+    return {"median_us": float(np.median(per_call)), "min_us": float(np.min(per_call)), "blocks": blocks,
+            "calls_per_block": calls}
 
 
 def time_numpy_floor(net: Any, blocks: int = 31, calls: int = 1000) -> dict:
     """Median µs of the three numpy calls any one-hidden-layer forward pass in numpy needs, with nothing else.
 
     The same shapes as μ_0 (hidden ``[ν, 7] @ [ξ, 1]``, the logistic on ν values, output ``[3, ν+1] @ [h, 1]``),
-    preallocated outputs, timed like :func:`time_mu0` (write loop subtracted): the floor of a numpy μ_0 on this
-    machine, against which the μ_0 goal can be read.
+    preallocated outputs, the input normalisation and biases folded into the matrices, timed like :func:`time_mu0`
+    (with the write of ξ, its loop subtracted): the floor of any numpy μ_0 on this machine, to read μ_0 against.
     """
     from scipy.special import expit
 

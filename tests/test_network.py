@@ -49,7 +49,7 @@ def test_round_trip_is_exact_and_pickle_free(tmp_path: Path) -> None:
     assert back.preset().V == SMALL.V and back.preset().N == 4
 
 
-def test_forward_matches_eq4_and_mu0_fast_path() -> None:
+def test_forward_matches_eq4_and_mu0() -> None:
     net = make_net()
     rng = np.random.default_rng(3)
     xi = rng.uniform(-1, 1, (7, 6)) * net.in_scale
@@ -59,6 +59,8 @@ def test_forward_matches_eq4_and_mu0_fast_path() -> None:
     mu0 = net.mu0()
     for s in range(7):
         np.testing.assert_allclose(mu0(xi[s]), reference_mu(net, 0, xi[s]), rtol=1e-12, atol=1e-14)
+    assert mu0(xi[0]) is mu0(xi[1]) is mu0.u  # its own output buffer, overwritten by each call
+    np.testing.assert_allclose(mu0.u, reference_mu(net, 0, xi[1]), rtol=1e-12, atol=1e-14)
     assert np.all(np.abs(batch) <= net.U)
 
 

@@ -43,8 +43,8 @@ def test_reference_follows_the_trained_discrete_dynamics_at_any_dividing_period(
         u = net.mu(0, xi)
         xi = step(xi, u, net.dt)
         for _ in range(n):
-            x_ref, xd_ref, u_ref = planner.step(target, planner.x_ref.copy())  # arm follows perfectly
-        np.testing.assert_allclose(u_ref, u[0], atol=1e-12)
+            x_ref, xd_ref = planner.step(target, planner.x_ref.copy())  # arm follows perfectly
+        np.testing.assert_allclose(planner.u, u[0], atol=1e-12)
         np.testing.assert_allclose(x_ref, target - xi[0, POS], atol=1e-12)
         np.testing.assert_allclose(xd_ref, -xi[0, VEL], atol=1e-12)
     assert planner.planner_steps == 12 and planner.resyncs == 0 and planner.clipped == 0
@@ -54,7 +54,7 @@ def test_starts_from_the_measured_hand_and_holds_without_target() -> None:
     net = _net()
     planner = ReferencePlanner(net, 0.01, resync_m=0.05)
     x_meas = np.array([0.1, 0.2, 0.3])
-    x_ref, xd_ref, _ = planner.step(np.array([np.nan, 0.0, 0.0]), x_meas)
+    x_ref, xd_ref = planner.step(np.array([np.nan, 0.0, 0.0]), x_meas)
     assert planner.active and planner.bad_targets == 1
     # No valid target yet: ξ = [0, −ẋ*] (hold still) from the measured hand; one tick moves at most U h²/2.
     assert np.abs(x_ref - x_meas).max() <= 0.5 * net.U * 0.01**2 + 1e-15
@@ -84,7 +84,7 @@ def test_resync_when_the_arm_is_blocked_so_nothing_winds_up() -> None:
     target = np.array([0.3, 0.0, 0.0])
     worst = 0.0
     for _ in range(300):  # 3 s with the hand stuck
-        x_ref, _, _ = planner.step(target, blocked)
+        x_ref, _ = planner.step(target, blocked)
         worst = max(worst, float(np.linalg.norm(x_ref - blocked)))
     assert planner.resyncs >= 1
     # The reference never runs farther from the arm than the re-sync distance plus one tick of motion.
@@ -100,8 +100,8 @@ def test_target_far_outside_the_workspace_is_safe() -> None:
     target = np.array([5.0, -3.0, 20.0])
     speeds = []
     for _ in range(600):
-        x_ref, xd_ref, u = planner.step(target, planner.x_ref.copy())
-        assert np.all(np.isfinite(x_ref)) and np.all(np.abs(u) <= net.U + 1e-12)
+        x_ref, xd_ref = planner.step(target, planner.x_ref.copy())
+        assert np.all(np.isfinite(x_ref)) and np.all(np.abs(planner.u) <= net.U + 1e-12)
         speeds.append(np.abs(xd_ref).max())
     assert planner.clipped > 0 and planner.speed_capped > 0
     # The trained box bounds the planner's input and the speed cap its speed (plus one planner step of u).
@@ -119,7 +119,7 @@ def test_reach_preset_closed_loop_meets_the_issue_goal() -> None:
         target = 0.30 * axis_dir
         t_reach, overshoot = None, 0.0
         for k in range(400):
-            x_ref, _, _ = planner.step(target, planner.x_ref.copy())
+            x_ref, _ = planner.step(target, planner.x_ref.copy())
             along = float(x_ref @ axis_dir)
             overshoot = max(overshoot, along - 0.30)
             if t_reach is None and np.linalg.norm(x_ref - target) <= 0.01:
@@ -195,49 +195,41 @@ class _ArrayPlanner:
         self.tick = (self.tick + 1) % self.n
 
 
-def test_float_hot_path_equals_the_array_formulation_with_clipping_capping_resyncs_and_bad_targets() -> None:
+def test_step_equals_the_array_formulation_with_clipping_capping_resyncs_and_bad_targets() -> None:
     """Random targets (some far outside the workspace, some non-finite) and a lagging, sometimes blocked arm: the
-    float planner gives the reference of the numpy formulation (to 1e-12) with the same counters, from arrays or
-    from float sequences alike."""
+    planner gives the reference of the frozen numpy formulation above (to 1e-12) with the same counters."""
     net = _reach_net()
     rng = np.random.default_rng(7)
-    bad = (math.nan, 0.0, 0.0)
-    for inputs in ("arrays", "floats", "kept tuple"):  # "kept tuple": the same object until it changes, as the daemon
-        new, ref = ReferencePlanner(net, 0.01, 0.05), _ArrayPlanner(net, 0.01, 0.05)
-        x = np.zeros(3)
-        target = np.zeros(3)
-        kept = tuple(target.tolist())
-        for k in range(1500):
-            if k % 150 == 0:
-                target = rng.normal(0.0, 0.3 if k % 300 else 3.0, 3)
-                kept = tuple(target.tolist())
-            sent = np.array(bad) if k % 97 == 5 else target
-            if k % 400 < 300:  # the arm lags the reference; then it is blocked
-                x = x + 0.5 * (ref.x_ref - x)
-            if inputs == "floats":
-                x_ref, xd_ref, u = new.step(tuple(sent.tolist()), x.tolist())
-            elif inputs == "kept tuple":
-                x_ref, xd_ref, u = new.step(bad if k % 97 == 5 else kept, x.tolist())
-            else:
-                x_ref, xd_ref, u = new.step(sent, x)
-            ref.step(sent, x)
-            np.testing.assert_allclose(x_ref, ref.x_ref, rtol=0, atol=1e-12)
-            np.testing.assert_allclose(xd_ref, ref.xd_ref, rtol=0, atol=1e-12)
-            np.testing.assert_allclose(u, ref.u, rtol=0, atol=1e-12)
-            assert new.x_star == tuple(x_ref.tolist()) and new.xd_star == tuple(xd_ref.tolist())
-        assert (new.clipped, new.speed_capped, new.resyncs, new.bad_targets) == (
-            ref.clipped, ref.speed_capped, ref.resyncs, ref.bad_targets)
-        assert new.clipped > 0 and new.speed_capped > 0 and new.resyncs > 0 and new.bad_targets > 0
+    bad = np.array([math.nan, 0.0, 0.0])
+    new, ref = ReferencePlanner(net, 0.01, 0.05), _ArrayPlanner(net, 0.01, 0.05)
+    x = np.zeros(3)
+    target = np.zeros(3)
+    for k in range(1500):
+        if k % 150 == 0:
+            target = rng.normal(0.0, 0.3 if k % 300 else 3.0, 3)
+        sent = bad if k % 97 == 5 else target
+        if k % 400 < 300:  # the arm lags the reference; then it is blocked
+            x = x + 0.5 * (ref.x_ref - x)
+        x_ref, xd_ref = new.step(sent, x)
+        ref.step(sent, x)
+        assert x_ref is new.x_ref and xd_ref is new.xd_ref
+        np.testing.assert_allclose(x_ref, ref.x_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(xd_ref, ref.xd_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(new.u, ref.u, rtol=0, atol=1e-12)
+    assert (new.clipped, new.speed_capped, new.resyncs, new.bad_targets) == (
+        ref.clipped, ref.speed_capped, ref.resyncs, ref.bad_targets)
+    assert new.clipped > 0 and new.speed_capped > 0 and new.resyncs > 0 and new.bad_targets > 0
 
 
-def test_step_floats_is_step_without_the_arrays() -> None:
-    net = _reach_net()
-    a, b = ReferencePlanner(net, 0.01, 0.05), ReferencePlanner(net, 0.01, 0.05)
-    target, x = (0.2, -0.1, 0.05), [0.0, 0.0, 0.0]
-    a.reset(x)
-    b.reset(x)
-    for _ in range(50):
-        x_ref, xd_ref, _ = a.step(target, x)
-        xs, xds = b.step_floats(target, x)
-        assert xs == tuple(x_ref.tolist()) and xds == tuple(xd_ref.tolist()) and (xs, xds) == (b.x_star, b.xd_star)
-    assert not b.x_ref.any() and not b.xd_ref.any() and not b.u.any()  # as reset left them
+def test_reset_takes_the_measured_velocity_and_deactivate_restarts_from_the_hand() -> None:
+    planner = ReferencePlanner(_net(), 0.01, 1.0)
+    planner.reset(np.array([0.1, 0.0, 0.0]), np.array([0.0, 0.05, 0.0]))
+    assert planner.active and planner.xd_ref.tolist() == [0.0, 0.05, 0.0] and not planner.u.any()
+    planner.step(np.array([0.2, 0.0, 0.0]), planner.x_ref.copy())
+    planner.deactivate()
+    hand = np.array([-0.1, 0.2, 0.3])
+    x_ref, xd_ref = planner.step(np.array([0.2, 0.0, 0.0]), hand)
+    # re-activated at the hand at rest: one tick moves it by at most U h²/2
+    net = _net()
+    assert planner.active and np.abs(x_ref - hand).max() <= 0.5 * net.U * 0.01**2 + 1e-15
+    assert np.abs(xd_ref).max() <= net.U * 0.01 + 1e-15

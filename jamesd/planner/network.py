@@ -11,7 +11,7 @@ tools read):
 * ``meta``: a JSON string (preset, samples, seed, training time, final cost, package version, certificate).
 
 :func:`load` validates everything once, at start-up, with a :class:`WeightsError` naming the problem; the online
-planner then uses :class:`Mu0`, an allocation-free forward pass of the first stage network (the RH law).
+planner then uses :class:`Mu0`, the forward pass of the first stage network (the RH law) with preallocated buffers.
 """
 
 from __future__ import annotations
@@ -20,13 +20,11 @@ import json
 import math
 import zipfile
 import zlib
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.special import expit as _expit  # logistic σ(x) = 1 / (1 + e^{-x}), a ufunc
 
 from jamesd.planner.problem import NU, NX, Preset
 
@@ -101,56 +99,37 @@ class Network:
         return self.U * np.tanh(h @ self.C[i].T + self.b[i])
 
     def mu0(self) -> Mu0:
-        """The allocation-free forward pass of the RH law μ_0."""
+        """The RH law μ_0 as a callable ``mu0(ξ) -> u`` [3] (m/s²) with preallocated buffers."""
         return Mu0(self)
 
 
 class Mu0:
-    """μ_0(ξ) for one sample with preallocated buffers (the receding-horizon law, evaluated every planner step).
+    """μ_0(ξ) for one sample with preallocated buffers: the receding-horizon law, evaluated every planner step.
 
-    The input normalisation, the biases and the hidden tanh's affine form ``tanh(a) = 2σ(2a) − 1`` (σ = logistic,
-    cheaper than numpy's float64 tanh) are folded into augmented matrices at construction, so one forward pass is
-    three numpy calls with output buffers and no allocation (dot, σ, dot; bound methods, positional ``out``: the
-    keyword form costs about 0.5 µs more per call), then the three output ``U·tanh`` in scalar math.
+    Built once from the network (the input normalisation folded into the hidden weights), then per call only
+    computes ``u = U·tanh(C_0·tanh(K_0·(ξ / in_scale) + k_0) + b_0)`` into its own buffers, allocation-free.
     """
 
     def __init__(self, net: Network) -> None:
-        nu = net.nu
-        # K_aug [ν, 7] = 2 [K_0 / in_scale | k_0] acts on [ξ, 1] and gives 2 a1, so σ(.) = (1 + tanh(a1)) / 2.
-        self._Ka = np.ascontiguousarray(2.0 * np.hstack([net.K[0] / net.in_scale, net.k[0][:, None]]))
-        # C_aug [3, ν+1] = [2 C_0 | b_0 − C_0 1] acts on [σ(2 a1), 1]: C_0 tanh(a1) + b_0.
-        self._Ca = np.ascontiguousarray(np.hstack([2.0 * net.C[0], (net.b[0] - net.C[0].sum(axis=1))[:, None]]))
-        self._U = float(net.U)
-        self.xi = np.zeros(NX + 1)  # input buffer [ξ, 1]: write ξ into xi[:6] (or use __call__)
-        self.xi[NX] = 1.0
-        self._h = np.zeros(nu + 1)
-        self._h[nu] = 1.0
-        self._hv = self._h[:nu]
-        self._y = np.zeros(NU)  # output pre-activation C_0 tanh(a1) + b_0
-        self.u = np.zeros(NU)  # output buffer of __call__ (m/s²)
-        self.evaluate = self._forward_pass()
-
-    def _forward_pass(self) -> Callable[[], tuple[float, float, float]]:
-        """The forward pass as a closure over its buffers (no attribute lookups per call)."""
-        hidden = np.asfortranarray(self._Ka).dot  # column-major: OpenBLAS's gemv is ~0.1 µs faster on it
-        output = self._Ca.dot
-        xi, hv, h, y, U, tanh, tolist = self.xi, self._hv, self._h, self._y, self._U, math.tanh, self._y.tolist
-
-        def evaluate() -> tuple[float, float, float]:
-            """μ_0 of the state already written into ``xi[:6]``: (u_x, u_y, u_z) in m/s²."""
-            hidden(xi, hv)
-            _expit(hv, hv)
-            output(h, y)
-            y0, y1, y2 = tolist()
-            return U * tanh(y0), U * tanh(y1), U * tanh(y2)
-
-        return evaluate
+        self._K = np.ascontiguousarray(net.K[0] / net.in_scale)  # K_0 acting on ξ directly [ν, 6] (1/m, s/m)
+        self._k = np.array(net.k[0])  # hidden biases [ν]
+        self._C = np.ascontiguousarray(net.C[0])  # output weights [3, ν]
+        self._b = np.array(net.b[0])  # output biases [3]
+        self._U = float(net.U)  # control bound (m/s²)
+        self._hidden = np.zeros(net.nu)
+        self.u = np.zeros(NU)  # the output buffer (m/s²)
 
     def __call__(self, xi: np.ndarray) -> np.ndarray:
-        """μ_0(ξ) for ξ [6] (m, m/s); returns the internal ``u`` buffer [3] (m/s², overwritten on the next call)."""
-        self.xi[:NX] = xi
-        self.u[:] = self.evaluate()
-        return self.u
+        """μ_0(ξ) for ξ [6] (m, m/s, order [dx, dvx, dy, dvy, dz, dvz]); returns the ``u`` buffer [3] (m/s²),
+        overwritten by the next call."""
+        h = np.dot(self._K, xi, out=self._hidden)
+        h += self._k
+        np.tanh(h, out=h)
+        u = np.dot(self._C, h, out=self.u)
+        u += self._b
+        np.tanh(u, out=u)
+        u *= self._U
+        return u
 
 
 def _check_period(dt: float, period_s: float) -> None:
