@@ -27,6 +27,7 @@ import sys
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.linalg import lapack
 
 from jamesd.config import CLIKConfig
 from jamesd.control.safety import check_joint_limits
@@ -55,7 +56,7 @@ def _sigma_min(S: np.ndarray) -> float:
 def jacobian_sigma_min(J: np.ndarray) -> float:
     """Smallest singular value σ_min (m/rad) of a 3×n Jacobian, i.e. √λ_min(J Jᵀ); NaN if J is not finite."""
     J = np.asarray(J, dtype=float)
-    if not np.all(np.isfinite(J)):
+    if not np.isfinite(J).all():
         return math.nan
     return _sigma_min(np.linalg.svd(J, compute_uv=False))
 
@@ -64,14 +65,13 @@ def _dls_solve(J: np.ndarray, v: np.ndarray, qdot_a: np.ndarray, k_bar: float, s
                out: np.ndarray) -> tuple[float, float]:
     """Eq. (6) with eq. (7) for a 3×m J, written into ``out`` [m]; returns (k² m²/rad², σ_min m/rad).
 
-    A non-finite J, or one whose J Jᵀ overflows, gives NaN everywhere (the SVD would raise on it); a non-finite
-    v or qdot_a gives a non-finite command.
+    A non-finite J, or one whose J Jᵀ overflows, gives NaN everywhere; a non-finite v or qdot_a gives a
+    non-finite command.
     """
-    if not np.all(np.isfinite(J)):
-        out.fill(math.nan)
-        return math.nan, math.nan
-    U, S, Vt = np.linalg.svd(J)  # U [3, 3], S [r], Vt [m, m], r = min(3, m)
-    if not S[0] < _SIGMA_OVERFLOW:  # J Jᵀ overflows
+    # LAPACK's SVD directly (what numpy.linalg.svd calls, without its ~10 µs of argument checks): U [3, 3], S [r],
+    # Vt [m, m], r = min(3, m); info ≠ 0 when it fails (NaN input), NaN singular values for an infinite entry
+    U, S, Vt, info = lapack.dgesdd(J, compute_uv=1, full_matrices=1)
+    if info != 0 or not S[0] < _SIGMA_OVERFLOW:  # J Jᵀ not finite
         out.fill(math.nan)
         return math.nan, math.nan
     r = S.shape[0]
@@ -84,7 +84,7 @@ def _dls_solve(J: np.ndarray, v: np.ndarray, qdot_a: np.ndarray, k_bar: float, s
     np.dot(Vt[:r].T, S / (S * S + k2) * (U[:, :r].T @ rhs), out=out)
     if not exact_null:
         out += qdot_a
-    elif r == TASK_DIM and float(np.prod(S * S)) > _NULL_DET_MIN:
+    elif r == TASK_DIM and float(S[0] * S[1] * S[2]) ** 2 > _NULL_DET_MIN:
         null = Vt[TASK_DIM:]  # orthonormal basis of ker J [m − 3, m]: P_N = I − J⁺J = nullᵀ null
         out += null.T @ (null @ qdot_a)
     return k2, sigma_min
@@ -141,8 +141,12 @@ def _worst_violation(qdot: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.
     The factor is qdot_i / bound_i; a bound of 0 (or of the wrong sign) toward the motion counts as infinite. Ties
     go to the lowest index.
     """
+    outside = (qdot > hi) | (qdot < lo)
+    outside &= ~held
+    if not outside.any():
+        return -1
     worst, worst_ratio = -1, -math.inf
-    for i in np.flatnonzero(((qdot > hi) | (qdot < lo)) & ~held).tolist():
+    for i in np.nonzero(outside)[0].tolist():
         c = float(qdot[i])
         bound = float(hi[i] if c > hi[i] else lo[i])
         ratio = c / bound if (bound > 0.0 if c > hi[i] else bound < 0.0) else math.inf
@@ -252,7 +256,8 @@ class CLIK:
             z = self._z
             z += np.multiply(e, dt, out=self._tmp)
             lim = self.cfg.integral_limit_m
-            np.clip(z, -lim, lim, out=z)
+            np.minimum(z, lim, out=z)  # each component within ±lim
+            np.maximum(z, -lim, out=z)
         return out
 
     def _hold_at_bounds(self, J: np.ndarray, v: np.ndarray, qa: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:

@@ -137,9 +137,9 @@ def _limit(q: np.ndarray, cmd: np.ndarray, dt: float, q_min: np.ndarray, q_max: 
            ramp: float, out: SafetyResult, lo: np.ndarray, hi: np.ndarray) -> SafetyResult:
     """limit_command on float arrays, ramp = qd_max/margin (1/s); ``lo``, ``hi`` are work buffers [n]."""
     n = q_min.shape[0]
-    if q.shape != (n,) or not np.all(np.isfinite(q)):
+    if q.shape != (n,) or not np.isfinite(q).all():
         return _fault(out, FAULT_Q)
-    if cmd.shape != (n,) or not np.all(np.isfinite(cmd)):
+    if cmd.shape != (n,) or not np.isfinite(cmd).all():
         return _fault(out, FAULT_COMMAND)
     if not 0.0 < dt < math.inf:
         return _fault(out, FAULT_DT)
@@ -148,7 +148,7 @@ def _limit(q: np.ndarray, cmd: np.ndarray, dt: float, q_min: np.ndarray, q_max: 
     np.minimum(cmd, hi, out=qdot)  # per-joint clamp to [lo_i, hi_i]
     np.maximum(qdot, lo, out=qdot)
     np.not_equal(qdot, cmd, out=out.limited)
-    peak = float(np.max(np.abs(qdot)))
+    peak = float(np.abs(qdot).max())
     if peak > qd_max:  # then one uniform scale to qd_max
         out.scale = qd_max / peak
         qdot *= out.scale
