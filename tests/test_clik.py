@@ -99,7 +99,7 @@ def test_step_is_eqs_6_7_10_tick_after_tick(cfg):
     kp, ki, dt = cfg.ke * cfg.tau_e, cfg.ke, 0.01
     z = np.zeros(3)  # ∫e dt of eq. (10)
     checked = 0
-    buffer = clik.step(ZERO3, ZERO3, ZERO3, KIN.jacobian(Q_START), Q_START, dt, saturated=True)
+    buffer = clik.step(ZERO3, ZERO3, ZERO3, KIN.fk_jac(Q_START)[1], Q_START, dt, saturated=True)
     for k in range(600):
         q = rng.uniform(Q_MIN, Q_MAX)
         x, J = KIN.fk_jac(q)
@@ -546,12 +546,11 @@ def _global_nearest(kin, q_min: np.ndarray, q_max: np.ndarray, target: np.ndarra
 
 
 AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
-# Rays along the six axes from each arm's start posture. In the directions left out the nearest reachable point
-# lies on another branch of postures (the shoulder turned the other way), which a local method cannot cross to:
+# Rays along the six axes from each arm's start posture. Along +z the 7-joint arm's nearest reachable point lies on
+# another branch of postures, which a local method cannot cross to (4.7 cm away):
 # test_a_target_whose_nearest_point_is_on_another_branch_settles_at_a_local_minimum.
-JUST_OUTSIDE = [("james", d) for d in ("+x", "-x", "-y", "-z")] + [("arm7", d) for d in ("+x", "-x", "+y", "-y",
-                                                                                         "-z")]
-OTHER_BRANCH = [("james", "+z"), ("arm7", "+z")]
+JUST_OUTSIDE = [("james", d) for d in AXES] + [("arm7", d) for d in AXES if d != "+z"]
+OTHER_BRANCH = [("arm7", "+z")]
 
 
 def _outside_case(arm_name: str, direction: str):
