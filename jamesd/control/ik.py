@@ -36,8 +36,12 @@ _LAMBDA_START = 1e-4  # initial LM damping λ (m²: it is added to J Jᵀ, J in 
 _LAMBDA_MIN = 1e-12
 _LAMBDA_MAX = 1e2  # no descent found even with steps of ~|Jᵀr|/λ: the seed has converged
 _STEP_MIN_RAD = 1e-10  # a projected step this small (max over joints): converged
-_GAIN_MIN_M = 1e-8  # an accepted step that brings the hand less than this much closer (m) ...
-_LAMBDA_CONVERGED = 1e-3  # ... with λ at most this (a Gauss–Newton-like step, not a damped one): converged
+# An accepted step that brings the hand less than max(_GAIN_MIN_M, _GAIN_MIN_REL·residual) closer, with λ at most
+# _LAMBDA_CONVERGED (a Gauss–Newton-like step, not a damped one): converged. Far from the target (a large residual)
+# Gauss–Newton converges only linearly; the verdict needs the distance to tens of µm, not to the last nm.
+_GAIN_MIN_M = 1e-6
+_GAIN_MIN_REL = 1e-3
+_LAMBDA_CONVERGED = 1e-3
 
 
 class Kinematics(Protocol):
@@ -177,7 +181,11 @@ class ReachabilityCheck:
         starts = [np.where(np.isfinite(current), current, self._fixed_seeds[0])]
         if self.best_q is not None:
             starts.append(self.best_q)
-        self._seeds = [_Seed(s) for s in (*starts, *self._fixed_seeds)]
+        unique: list[np.ndarray] = []
+        for s in (*starts, *self._fixed_seeds):  # the same posture twice would do the same work twice
+            if not any(np.array_equal(s, u) for u in unique):
+                unique.append(s)
+        self._seeds = [_Seed(s) for s in unique]
         self._queue = list(self._seeds)
         self._track = None
         self._best_seed = None
@@ -227,7 +235,8 @@ class ReachabilityCheck:
             self._found(seed)
             return
         step = self._propose(seed)
-        small_gain = 0.0 <= gain < _GAIN_MIN_M and seed.lam <= _LAMBDA_CONVERGED  # a Gauss–Newton-like step
+        small_gain = (0.0 <= gain < max(_GAIN_MIN_M, _GAIN_MIN_REL * seed.residual)
+                      and seed.lam <= _LAMBDA_CONVERGED)
         if (seed.q is None or seed.lam > _LAMBDA_MAX or step < _STEP_MIN_RAD or small_gain
                 or seed.iterations >= self.max_iterations):
             self._finish(seed)
