@@ -68,10 +68,13 @@ def _dls_solve(J: np.ndarray, v: np.ndarray, qdot_a: np.ndarray, k_bar: float, s
     A non-finite J, or one whose J Jᵀ overflows, gives NaN everywhere; a non-finite v or qdot_a gives a
     non-finite command.
     """
-    # LAPACK's SVD directly (what numpy.linalg.svd calls, without its ~10 µs of argument checks): U [3, 3], S [r],
-    # Vt [m, m], r = min(3, m); info ≠ 0 when it fails (NaN input), NaN singular values for an infinite entry
+    if not np.isfinite(J).all():  # (LAPACK's SVD may never return on an infinite entry)
+        out.fill(math.nan)
+        return math.nan, math.nan
+    # LAPACK's SVD directly (what numpy.linalg.svd calls, without its ~8 µs of argument checks): U [3, 3], S [r],
+    # Vt [m, m], r = min(3, m)
     U, S, Vt, info = lapack.dgesdd(J, compute_uv=1, full_matrices=1)
-    if info != 0 or not S[0] < _SIGMA_OVERFLOW:  # J Jᵀ not finite
+    if info != 0 or not S[0] < _SIGMA_OVERFLOW:  # failed, or J Jᵀ overflows
         out.fill(math.nan)
         return math.nan, math.nan
     r = S.shape[0]
