@@ -69,7 +69,7 @@ class CoreTick:
         q = self.q
         x, J = self.kin.fk_jac(q)
         target = self.targets[(self.n // self.every) % len(self.targets)]
-        x_ref, xd_ref, _u = self.planner.step(target, x)
+        x_ref, xd_ref = self.planner.step(target, x)
         qdot = self.clik.step(x_ref, xd_ref, x, J, q, self.dt, self.saturated)
         res = self.safety.apply(q, qdot, self.safety_dt)
         self.saturated = res.saturated
