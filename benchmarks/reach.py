@@ -214,7 +214,7 @@ class CartesianMethod:
 
     def tick(self, q: np.ndarray, target: np.ndarray) -> np.ndarray:
         x, J = self.kin.fk_jac(q)
-        x_ref, xd_ref, _ = self.planner.step(target, x)
+        x_ref, xd_ref = self.planner.step(target, x)
         self.lead_m.append(float(np.linalg.norm(x_ref - x)))
         lo, hi = self.safety.bounds(q, SAFETY_DT)
         use_bounds = (lo, hi) if self.bounds and not self.keep_direction else None
@@ -236,8 +236,8 @@ class CartesianMethod:
         c = self.counts
         c["ticks"] += 1
         c["speed_scaled"] += res.scale < 1.0
-        c["limit_clamped"] += res.limited != 0
-        c["clik_held"] += self.clik.last_fixed != 0
+        c["limit_clamped"] += bool(res.limited.any())
+        c["clik_held"] += bool(self.clik.last_held.any())
         c["direction_scaled"] += scaled
         return res.qdot.copy()
 
