@@ -216,7 +216,7 @@ class Controller:
         self._following = follow
         if not follow:
             return self._hold(target, q, t)
-        x_ref, xd_ref = self.planner.step(target, x)[:2]  # (until H1 lands: today it also returns u)
+        x_ref, xd_ref = self.planner.step(target, x)
         out.x_ref[:] = x_ref
         out.xd_ref[:] = xd_ref
         t = self._mark(1, t)
