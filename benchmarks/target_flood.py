@@ -39,8 +39,8 @@ POINTS = ((0.20, -0.20, -0.10), (0.17, -0.21, -0.14))
 PUBLISHER = r"""
 import math, os, random, sys, time
 import msgpack, zenoh
-from jamesd.client import client_config
-from jamesd.messages import encode_target
+from jamesd_client import client_config
+from jamesd_client.messages import encode_target
 ep, valid_hz, garbage_hz, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 points = ((0.20, -0.20, -0.10), (0.17, -0.21, -0.14))
 rng = random.Random(1)
@@ -73,7 +73,7 @@ print(nv, ng)
 def run_row(garbage_hz: float, seconds: float, rt: bool) -> dict:
     """One daemon run with the flood at ``garbage_hz``; what was sent, followed, counted, and the loop's phases."""
     sys.path.insert(0, str(ROOT))
-    from jamesd.client import ArmClient
+    from jamesd_client import ArmClient
     from tests.zenoh_helpers import endpoint, free_port
 
     ep = endpoint(free_port())
@@ -101,7 +101,7 @@ def run_row(garbage_hz: float, seconds: float, rt: bool) -> dict:
                 raise RuntimeError(f"publisher failed: {err}")
             for st in arm.states(0.5):
                 last = st
-        arm_stop = subprocess.run([sys.executable, "-m", "jamesd.ctl", "stop", "--connect", ep],
+        arm_stop = subprocess.run([sys.executable, "-m", "jamesd_client.ctl", "stop", "--connect", ep],
                                   capture_output=True, text=True, timeout=60)
         daemon.wait(60.0)
         run = json.loads((rec / "run.json").read_text())

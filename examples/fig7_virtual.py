@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from vision_publisher import reachable_targets
 
 from jamesd import analysis
-from jamesd.client import ArmClient
+from jamesd_client import ArmClient
 
 
 def _free_endpoint() -> str:

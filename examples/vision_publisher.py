@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 
-from jamesd.client import DEFAULT_CONNECT, ArmClient
 from jamesd.config import RobotConfig
 from jamesd.control.kinematics import ArmKinematics
+from jamesd_client import DEFAULT_CONNECT, ArmClient
 
 
 def reachable_targets(n: int, seed: int, spread_deg: float = 25.0, margin_deg: float = 10.0) -> np.ndarray:

@@ -76,3 +76,33 @@ def test_the_import_scanner_sees_lazy_imports(tmp_path: Path, snippet: str, expe
     f.write_text(snippet, encoding="utf-8")
     assert _imports(f) == expected
     assert _offenders([f], CORE_FORBIDDEN)
+
+
+CLIENT = Path(__file__).resolve().parents[1] / "client" / "jamesd_client"
+CLIENT_ALLOWED = ("zenoh", "msgpack", "jamesd_client")
+
+
+def test_the_client_distribution_needs_only_zenoh_msgpack_and_the_standard_library() -> None:
+    """jamesd-client (client/) is all a vision host installs: it imports nothing of jamesd, numpy or the stack."""
+    import sys
+
+    bad = []
+    for f in sorted(CLIENT.rglob("*.py")):
+        tree = ast.parse(f.read_text(encoding="utf-8"), filename=str(f))
+        for node in ast.walk(tree):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
+            for name in names:
+                top = name.split(".")[0]
+                if top not in sys.stdlib_module_names and top not in CLIENT_ALLOWED and top != "__future__":
+                    bad.append(f"{f.name} imports {name}")
+    assert bad == []
+
+
+def test_jamesd_has_one_schema_the_clients() -> None:
+    """jamesd.messages re-exports the client's schemas (one definition), it does not define its own."""
+    import jamesd_client.messages as client_messages
+    from jamesd import messages
+
+    for name in ("STATE_FIELDS", "REASONS", "decode_target", "decode_state", "encode_target", "MessageError"):
+        assert getattr(messages, name) is getattr(client_messages, name), name

@@ -1,15 +1,15 @@
-"""The `jamesd` and `jamesd-target` command lines: flags, configuration errors, exit statuses."""
+"""The `jamesd` command line: flags, configuration errors, exit statuses (`jamesd-target`: client/tests and
+tests/test_ctl.py)."""
 
 from __future__ import annotations
 
 import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
 import pytest
 
-from jamesd import cli, target_cli
+from jamesd import cli
 from jamesd.config import Config, from_dict, load
 from jamesd.io.recorder import config_to_toml
 
@@ -98,39 +98,3 @@ def test_systemd_unit_has_the_required_settings() -> None:
     assert "bitrate" in script and 'ip link set "$iface" up' in script
     out = subprocess.run(["sh", "-n", str(ROOT / "systemd" / "jamesd-can-up")], capture_output=True)
     assert out.returncode == 0
-
-
-def test_target_cli_rejects_bad_targets_and_missing_daemon(capsys: pytest.CaptureFixture[str]) -> None:
-    assert target_cli.main(["0", "0", "9"]) == 2
-    assert "invalid target" in capsys.readouterr().err
-    from tests.zenoh_helpers import endpoint, free_port
-    ep = endpoint(free_port())
-    assert target_cli.main(["0.1", "0.1", "-0.2", "--connect", ep, "--wait", "0.3"]) == 1
-    assert "no jamesd subscriber" in capsys.readouterr().err
-
-
-def test_target_cli_one_shot_and_repeat_reach_a_subscriber() -> None:
-    from jamesd.config import ZenohConfig
-    from jamesd.io.zenoh import ZenohIO
-    from tests.zenoh_helpers import endpoint, free_port
-    ep = endpoint(free_port())
-    io = ZenohIO(ZenohConfig(listen=(ep,)))
-    try:
-        r = subprocess.run([sys.executable, "-m", "jamesd.target_cli", "0.2", "0.05", "-0.25", "--connect", ep],
-                           capture_output=True, text=True, timeout=30)
-        assert r.returncode == 0, r.stderr
-        import time
-        end = time.monotonic() + 2
-        while not io.target.poll() and time.monotonic() < end:
-            time.sleep(0.01)
-        assert list(io.target.p) == [0.2, 0.05, -0.25]
-        r = subprocess.run([sys.executable, "-m", "jamesd.target_cli", "0.1", "0.0", "-0.3", "--connect", ep,
-                            "--repeat", "50", "--count", "10"], capture_output=True, text=True, timeout=30)
-        assert r.returncode == 0 and "sent 10 targets" in r.stdout
-        end = time.monotonic() + 2
-        while list(io.target.p) != [0.1, 0.0, -0.3] and time.monotonic() < end:
-            io.target.poll()
-            time.sleep(0.005)
-        assert io.target.accepted >= 2 and list(io.target.p) == [0.1, 0.0, -0.3]
-    finally:
-        io.close()

@@ -12,14 +12,14 @@ import time
 import pytest
 import zenoh
 
-from jamesd import ctl
 from jamesd.messages import StateEncoder
+from jamesd_client import ctl
 from tests.e2e_helpers import start_daemon
 from tests.zenoh_helpers import endpoint, free_port
 
 
 def jamesd_ctl(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "jamesd.ctl", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "jamesd_client.ctl", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -119,3 +119,24 @@ def test_status_text_names_target_error_and_faults() -> None:
     assert "mode:    fault" in text and "held:    yes" in text
     assert "target:  (+0.250, +0.100, -0.200) m (seq 7)" in text and "error:   12.3 mm" in text
     assert "faults:  board 12: no feedback for 18 ms" in text
+
+
+def test_jamesd_target_exits_0_only_when_the_daemon_follows_its_target() -> None:
+    """jamesd-target against the real daemon: followed (its seq echoed) → 0; held → 1 and why; no daemon → 1."""
+    d = start_daemon()
+    try:
+        st = d.client.latest_state(5.0)
+        assert st is not None and st["x"] is not None
+        p = [str(round(v + dv, 3)) for v, dv in zip(st["x"], (0.02, 0.0, 0.01), strict=True)]
+        r = subprocess.run([sys.executable, "-m", "jamesd_client.target_cli", *p, "--connect", d.endpoint],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "followed by jamesd" in r.stdout, r.stderr
+        assert jamesd_ctl("hold", "--connect", d.endpoint).returncode == 0
+        r = subprocess.run([sys.executable, "-m", "jamesd_client.target_cli", *p, "--connect", d.endpoint,
+                            "--wait", "2"], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1 and "held" in r.stderr, (r.stdout, r.stderr)
+    finally:
+        d.close()
+    r = subprocess.run([sys.executable, "-m", "jamesd_client.target_cli", "0.2", "-0.2", "-0.1", "--connect",
+                        endpoint(free_port()), "--wait", "0.3"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "no jamesd subscriber" in r.stderr

@@ -155,3 +155,26 @@ def test_decode_state_rejects_malformed() -> None:
         m.decode_state(pk(bad))
     with pytest.raises(m.MessageError):
         m.decode_state(b"\xc1")
+
+
+def test_the_state_encoder_writes_every_field_of_the_schema_and_no_other() -> None:
+    assert set(m.StateEncoder(4).msg) == set(m.STATE_FIELDS)
+
+
+def test_docs_zenoh_md_names_and_types_every_state_field_as_the_schema_does() -> None:
+    """docs/zenoh.md's state table and STATE_FIELDS: the same fields, the same types (one contract, written twice:
+    the user's page and the schema module; this keeps them from drifting)."""
+    import re
+    from pathlib import Path
+
+    section = (Path(__file__).parents[1] / "docs" / "zenoh.md").read_text(encoding="utf-8").split("## State", 1)[1]
+    section = section.split("\n## ", 1)[0]
+    documented: dict[str, str] = {}
+    for line in section.splitlines():
+        row = re.match(r"^\| (`[^|]+`) \| ([^|]+) \|", line)
+        if row:
+            for name in re.findall(r"`(\w+)`", row.group(1)):
+                documented[name] = row.group(2).strip()
+    assert set(documented) == set(m.STATE_FIELDS)
+    for name, typ in documented.items():
+        assert m.STATE_FIELDS[name].startswith(f"{typ}:"), (name, typ, m.STATE_FIELDS[name])

@@ -23,12 +23,14 @@ VENV = "/opt/jamesd/venv"
 
 @pytest.fixture(scope="module")
 def venv(tmp_path_factory) -> Path:
-    """The install docs/operation.md makes on the robot PC, in a temporary directory: a venv with jamesd in it."""
+    """The install docs/operation.md makes on the robot PC, in a temporary directory: a venv with jamesd (and the
+    jamesd-client distribution it depends on) in it."""
     d = tmp_path_factory.mktemp("opt") / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(d)], check=True,
                    timeout=120)
     r = subprocess.run([sys.executable, "-m", "pip", "--python", str(d / "bin" / "python"), "install", "-q",
-                        "--no-deps", "-e", str(ROOT)], capture_output=True, text=True, timeout=600)
+                        "--no-deps", "-e", str(ROOT / "client"), "-e", str(ROOT)], capture_output=True, text=True,
+                       timeout=600)
     assert r.returncode == 0, r.stderr
     assert (d / "bin" / "jamesd").is_file()
     return d
@@ -107,7 +109,7 @@ def test_vision_robot_and_monitor_through_a_router_on_loopback(tmp_path: Path) -
             seq = vision.send_target(p)
             got = vision.wait_state(lambda s: s.get("target_seq") == seq, 5.0)
             assert got is not None and got["target"] == pytest.approx(p)
-        mon = [sys.executable, "-m", "jamesd.ctl", "--zenoh-config", str(cfg["monitor"])]
+        mon = [sys.executable, "-m", "jamesd_client.ctl", "--zenoh-config", str(cfg["monitor"])]
         r = subprocess.run([*mon, "status"], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and "mode:    active" in r.stdout and f"(seq {seq})" in r.stdout, r.stderr
         r = subprocess.run([*mon, "stop"], capture_output=True, text=True, timeout=60)

@@ -102,7 +102,7 @@ def test_only_vision_moves_the_arm(tmp_path: Path, variant: str) -> None:
             start = list(st["x"])
             away = [start[0] + 0.04, start[1], start[2] + 0.02]
             for args in (["--zenoh-config", str(d / "monitor.json5")], ["--connect", endpoint(port)]):
-                r = run("jamesd.target_cli", *args, "--wait", "2", *map(str, away))
+                r = run("jamesd_client.target_cli", *args, "--wait", "2", *map(str, away))
                 assert r.returncode == 1 and "no jamesd subscriber" in r.stderr, (args, r.stdout, r.stderr)
             with ArmClient((endpoint(port),)) as nobody:  # a peer without credentials: opens, never connects
                 for arm in (monitor, nobody):
@@ -113,14 +113,14 @@ def test_only_vision_moves_the_arm(tmp_path: Path, variant: str) -> None:
                 assert st is not None and st["target"] is None and st["targets"] == 0 and not st["held"]
                 assert st["rejected"] == 0  # dropped by Zenoh: never arrived, so not even rejected
 
-            r = run("jamesd.ctl", "status", "--zenoh-config", str(d / "monitor.json5"))
+            r = run("jamesd_client.ctl", "status", "--zenoh-config", str(d / "monitor.json5"))
             assert r.returncode == 0 and "mode:    active" in r.stdout, r.stderr
-            r = run("jamesd.ctl", "hold", "--zenoh-config", str(d / "monitor.json5"), "--timeout", "2")
+            r = run("jamesd_client.ctl", "hold", "--zenoh-config", str(d / "monitor.json5"), "--timeout", "2")
             assert r.returncode == 1 and "may not send commands" in r.stderr, r.stderr
 
             # vision's target is followed
             target = [round(v, 3) for v in away]
-            r = run("jamesd.target_cli", "--zenoh-config", str(d / "vision.json5"), *map(str, target))
+            r = run("jamesd_client.target_cli", "--zenoh-config", str(d / "vision.json5"), *map(str, target))
             assert r.returncode == 0, r.stderr
             st = monitor.wait_state(lambda s: s["target"] is not None and s["err"] is not None and s["err"] < 0.01,
                                     20.0)
@@ -141,10 +141,10 @@ def test_only_vision_moves_the_arm(tmp_path: Path, variant: str) -> None:
 
             # vision's hold and resume are obeyed, and its stop ends the daemon
             vision = ["--zenoh-config", str(d / "vision.json5")]
-            assert run("jamesd.ctl", "hold", *vision).returncode == 0
+            assert run("jamesd_client.ctl", "hold", *vision).returncode == 0
             assert monitor.wait_state(lambda s: s["held"], 5.0) is not None
-            assert run("jamesd.ctl", "resume", *vision).returncode == 0
-            r = run("jamesd.ctl", "stop", *vision)
+            assert run("jamesd_client.ctl", "resume", *vision).returncode == 0
+            r = run("jamesd_client.ctl", "stop", *vision)
             assert r.returncode == 0, r.stderr
         assert daemon.wait(15) == 0
         err = daemon.communicate()[1]

@@ -98,8 +98,8 @@ def test_garbage_after_a_valid_target_in_the_same_tick_does_not_hide_it() -> Non
 _PUBLISHER = textwrap.dedent("""
     import math, sys, time
     import msgpack, zenoh
-    from jamesd.client import client_config
-    from jamesd.messages import encode_target
+    from jamesd_client import client_config
+    from jamesd_client.messages import encode_target
     ep, garbage_hz, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
     garbage = [b"\\xc1garbage", msgpack.packb({"p": [math.nan, 0.0, 0.0]}), msgpack.packb({"p": [0.1, 0.2]}),
                bytes(2048), msgpack.packb({"p": [9.0, 0.0, 0.0]})]

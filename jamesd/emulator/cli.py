@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of jamesd-emulator."""
-    ap = argparse.ArgumentParser(prog="jamesd-emulator", description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(prog="jamesd-emulator", description=__doc__.split("\n\n")[0].replace("``", ""),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--interface", required=True, help="python-can interface (socketcan, udp_multicast, pcan, ...)")
     ap.add_argument("--channel", required=True, help="python-can channel (vcan0, a multicast group, ...)")

@@ -140,7 +140,7 @@ def read_config(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
 def build_parser() -> argparse.ArgumentParser:
     """The jamesd-train argument parser."""
     d = erim.TrainConfig()
-    ap = argparse.ArgumentParser(prog="jamesd-train", description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(prog="jamesd-train", description=__doc__.split("\n\n")[0].replace("``", ""),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="paper",
                     help=f"problem preset ({', '.join(sorted(PRESETS))}; joint-reach: the joint-space planner)")

@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 from types import FrameType
 
-from jamesd.client import DEFAULT_CONNECT, client_config
 from jamesd.config import ConfigError, load
 from jamesd.messages import MessageError, decode_state
+from jamesd_client.client import DEFAULT_CONNECT, client_config
 
 DEFAULT_PORT = 8765
 STATE_QUEUE = 256  # state messages buffered between Zenoh and the publisher (the oldest dropped when full)

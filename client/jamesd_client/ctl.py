@@ -1,4 +1,4 @@
-"""``jamesd-ctl hold|resume|stop|status``: operate a running jamesd over Zenoh, and check that it obeyed.
+"""jamesd-ctl hold|resume|stop|status: operate a running jamesd over Zenoh, and check that it obeyed.
 
     jamesd-ctl status                    # mode, held, target, error, faults of the daemon on tcp/127.0.0.1:7447
     jamesd-ctl status --json             # the newest state message as JSON
@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from jamesd.client import DEFAULT_CONNECT, ArmClient
+from jamesd_client.client import DEFAULT_CONNECT, ArmClient
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -31,8 +31,8 @@ EXIT_USAGE = 2
 COMMANDS = ("hold", "resume", "stop", "status")
 
 
-_SUMMARY = __doc__.split("\n\n")[0].split(": ", 1)[1]
-_DESCRIPTION = _SUMMARY[:1].upper() + _SUMMARY[1:]
+_DESCRIPTION = "Operate a running jamesd over Zenoh (hold, resume, stop, status), and check that it obeyed."
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``jamesd-ctl``."""
@@ -67,9 +67,24 @@ def status_text(st: dict[str, Any]) -> str:
         *([("result", str(st["result"]))] if st.get("result") is not None else []),
         ("hand", _fmt_vec(st.get("x"), "m")),
         ("q", "(" + ", ".join(f"{x:.2f}" for x in st["q"]) + ") deg"),
-        ("t", f"{st['t']:.1f} s, {st.get('overruns', 0)} overruns, {st.get('rejected', 0)} targets rejected"),
+        ("t", f"{st['t']:.1f} s, {st.get('overruns', 0)} overruns, {st.get('rejected', 0)} targets rejected"
+              + _reasons(st.get("rejected_by"))),
+        *([("record", _recording(st))] if st.get("recording") is not None else []),
     ]
     return "\n".join(f"{k + ':':<8} {v}" for k, v in rows)
+
+
+def _reasons(by: dict[str, int] | None) -> str:
+    """`` (not_msgpack 12, non_finite 3)``: the rejections per reason, most frequent first ('' when none)."""
+    if not by:
+        return ""
+    return " (" + ", ".join(f"{k} {v}" for k, v in sorted(by.items(), key=lambda kv: (-kv[1], kv[0]))) + ")"
+
+
+def _recording(st: dict[str, Any]) -> str:
+    dropped = st.get("recording_dropped") or 0
+    return ("recording" if st["recording"] else "STOPPED (see the daemon's log and run.json)") + (
+        f", {dropped} ticks/frames dropped" if dropped else "")
 
 
 def _wait(arm: ArmClient, done: Callable[[dict[str, Any]], bool], timeout: float,
