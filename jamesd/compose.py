@@ -10,13 +10,14 @@ Every failure here is a :class:`~jamesd.daemon.StartupError` naming what failed 
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 from jamesd import __version__
-from jamesd.config import Config
+from jamesd.config import Config, beyond_rating
 from jamesd.control.controller import Controller
 from jamesd.control.kinematics import ArmKinematics, KinematicsError
 from jamesd.daemon import Daemon, StartupError
@@ -135,6 +136,8 @@ def build_daemon(cfg: Config, opts: RunOptions) -> Daemon:
     """
     from jamesd.io.zenoh import ZenohIO, ZenohSetupError
 
+    if (excess := beyond_rating(cfg)) is not None:
+        logging.getLogger("jamesd").warning("safety: %s — experiments only, the arm is not rated for this", excess)
     net = load_weights(cfg)
     period_s = cfg.loop.period_ms * 1e-3
     recorder = open_recorder(cfg, opts, "virtual" if opts.virtual else cfg.can.channel)

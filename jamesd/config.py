@@ -35,6 +35,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from jamesd.model import URDF_PATH
+from jamesd.model.rating import ArmRating, MissingJointError, RatingError, arm_rating
+
 
 class ConfigError(ValueError):
     """A configuration value is unknown, of the wrong type or out of range; the message names the key."""
@@ -213,17 +216,24 @@ class CLIKConfig:
 class SafetyConfig:
     """The last layer before the wire.
 
+    The arm's rating, each joint's rated speed, is not set here: it is a property of the arm, its URDF's
+    ``<limit velocity>`` (``robot.urdf``; James: 25 °/s, :mod:`jamesd.model.rating`). Neither speed below may
+    exceed it unless ``allow_beyond_rating`` is set.
+
     Attributes:
-        qd_max_deg_s: joint-velocity saturation (deg/s); never above ``qd_limit_deg_s``.
-        qd_limit_deg_s: the hard ceiling the configuration may not exceed (paper: ±25 deg/s).
+        qd_max_deg_s: joint-velocity saturation (deg/s); never above ``qd_limit_deg_s`` nor the arm's rating.
+        qd_limit_deg_s: a ceiling for ``qd_max_deg_s`` (deg/s; paper: ±25 deg/s), itself within the rating.
         limit_margin_deg: distance from a joint limit (deg) within which the command decelerates.
         feedback_timeout_periods: broadcast periods without feedback from a board before a fault.
+        allow_beyond_rating: let ``qd_max_deg_s``/``qd_limit_deg_s`` exceed the arm's rating (experiments only:
+            the daemon then warns at start-up and says so in every state message, ``beyond_rating``).
     """
 
     qd_max_deg_s: float = 25.0
     qd_limit_deg_s: float = 25.0
     limit_margin_deg: float = 5.0
     feedback_timeout_periods: int = 3
+    allow_beyond_rating: bool = False
 
 
 @dataclass(frozen=True)
@@ -301,7 +311,9 @@ class ZenohConfig:
         mode: ``peer`` or ``client``.
         listen: endpoints to listen on (default loopback only).
         connect: endpoints to connect to (routers, other peers).
-        config_file: a Zenoh JSON5 configuration file; when set it is the base, listen/connect are added.
+        config_file: a Zenoh JSON5 configuration file; when set it is the base and decides where jamesd listens:
+            ``connect`` and ``listen`` endpoints are added to the file's, but only those given explicitly
+            (``--zenoh-listen``, a ``listen`` key next to ``config_file``): the default loopback listener is not.
         prefix: key prefix; the daemon uses PREFIX/target, PREFIX/state, PREFIX/command.
         state_decimation: publish the state every Nth tick.
         multicast_scouting: Zenoh multicast scouting (off by default: no traffic beyond the endpoints).
@@ -331,6 +343,39 @@ class Config:
 
 # --------------------------------------------------------------------------------------------------------------
 # Validation
+
+RATING_TOLERANCE_DEG_S = 1e-9  # the rating read back from rad/s: 25 deg/s -> 0.4363... rad/s -> 25 deg/s
+
+
+def _rating(cfg: Config) -> ArmRating | None:
+    """The configured joints' rating from the configured URDF; ConfigError naming ``robot.urdf`` when a joint's
+    rating is unusable. None when the file is unreadable or lacks a configured joint: then there is no arm to rate,
+    and the kinematics refuses the configuration at start-up with its own message."""
+    try:
+        return arm_rating(cfg.robot.urdf or URDF_PATH, [j.name for j in cfg.robot.joints])
+    except MissingJointError:
+        return None
+    except RatingError as exc:
+        raise ConfigError(f"robot.urdf: {exc}") from None
+
+
+def beyond_rating(cfg: Config) -> str | None:
+    """With ``safety.allow_beyond_rating``: what exceeds the arm's rating, for the start-up warning; else None.
+
+    The commanded joint speed is ``min(qd_max_deg_s, qd_limit_deg_s)``; None when it is within every joint's
+    rating (then the override changes nothing).
+    """
+    s = cfg.safety
+    speed = min(s.qd_max_deg_s, s.qd_limit_deg_s)
+    rating = _rating(cfg)
+    if rating is None:
+        return None
+    over = [j for j in rating.joints if speed > j.velocity_deg_s + RATING_TOLERANCE_DEG_S]
+    if not over:
+        return None
+    names = ", ".join(f"{j.name} {j.velocity_deg_s:g}" for j in over)
+    return (f"joint speeds up to {speed:g} deg/s, beyond the arm's rating (deg/s: {names}; <limit velocity> in "
+            f"{rating.source}): [safety] allow_beyond_rating = true")
 
 def validate(cfg: Config) -> Config:
     """Check ranges and cross-field consistency; raise ConfigError naming the key. Returns ``cfg``."""
@@ -381,8 +426,24 @@ def validate(cfg: Config) -> Config:
     if len(set(pairs)) != len(pairs):
         raise ConfigError("robot.joints: two joints share a board channel")
     s = cfg.safety
-    if not 0 < s.qd_max_deg_s <= s.qd_limit_deg_s:
-        raise ConfigError(f"safety.qd_max_deg_s: must be in (0, {s.qd_limit_deg_s}], not {s.qd_max_deg_s}")
+    rating = _rating(cfg)
+    for key in ("qd_max_deg_s", "qd_limit_deg_s"):
+        value = getattr(s, key)
+        if not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"safety.{key}: must be a positive number of deg/s, not {value}")
+        if rating is None or s.allow_beyond_rating:
+            continue
+        slow = rating.slowest()
+        if value > slow.velocity_deg_s + RATING_TOLERANCE_DEG_S:
+            raise ConfigError(
+                f"safety.{key} = {value:g} deg/s is above the arm's rating, {slow.velocity_deg_s:g} deg/s (joint "
+                f"{slow.name}: <limit velocity=\"{slow.velocity_rad_s:.6g}\"> rad/s in {rating.source}). The rating is "
+                "a property of the arm, not a setting: stay within it, or set [safety] allow_beyond_rating = true "
+                "(experiments only)")
+    if not s.qd_max_deg_s <= s.qd_limit_deg_s:
+        raise ConfigError(f"safety.qd_max_deg_s: must be in (0, {s.qd_limit_deg_s:g}] (safety.qd_limit_deg_s), not "
+                          f"{s.qd_max_deg_s:g}" + (": raise safety.qd_limit_deg_s with it" if s.allow_beyond_rating
+                                                   else ""))
     if s.limit_margin_deg < 0:
         raise ConfigError("safety.limit_margin_deg: must be >= 0")
     if s.feedback_timeout_periods < 1:
@@ -549,6 +610,10 @@ def from_dict(table: dict[str, Any], base: Config | None = None, *, base_dir: st
     """
     if base_dir is not None:
         table = _resolve_paths(table, Path(base_dir))
+    z = table.get("zenoh")
+    if isinstance(z, dict) and z.get("config_file") and "listen" not in z:
+        # with a Zenoh file, jamesd listens only where the file says: the default loopback listener is not added
+        table = {**table, "zenoh": {**z, "listen": []}}
     cfg = _build(Config, table, "", base or Config())
     return validate(cfg)
 

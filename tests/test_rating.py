@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from jamesd.config import RobotConfig, load
+from jamesd.config import ConfigError, RobotConfig, beyond_rating, load
 from jamesd.model import URDF_PATH, pinocchio_model
 from jamesd.model.build import RATED_SPEED_DEG_S, james_arm_urdf
-from jamesd.model.rating import RatingError, arm_rating
+from jamesd.model.rating import MissingJointError, RatingError, arm_rating
 
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = [j.name for j in RobotConfig().joints]
@@ -72,10 +72,82 @@ def test_a_joint_without_a_usable_rating_is_an_error_naming_file_and_joint(tmp_p
 
 def test_missing_joint_and_unreadable_file(tmp_path: Path) -> None:
     p = _urdf(tmp_path, '<limit lower="-1" upper="1" effort="1" velocity="1"/>')
-    with pytest.raises(RatingError, match="no joint 'q9'"):
+    with pytest.raises(MissingJointError, match="no joint 'q9'"):
         arm_rating(p, ["q9"])
-    with pytest.raises(RatingError, match="cannot read the robot description"):
+    with pytest.raises(MissingJointError, match="cannot read the robot description"):
         arm_rating(tmp_path / "missing.urdf", ["q0"])
     (tmp_path / "bad.urdf").write_text("<robot")
     with pytest.raises(RatingError, match="cannot read"):
         arm_rating(tmp_path / "bad.urdf", ["q0"])
+
+
+# -- the configuration's speeds against the rating (jamesd.config) ---------------------------------------------
+
+def _toml(tmp_path: Path, safety: str) -> Path:
+    p = tmp_path / "site.toml"
+    p.write_text(f"[safety]\n{safety}\n")
+    return p
+
+
+@pytest.mark.parametrize("safety", ["qd_max_deg_s = 90", "qd_limit_deg_s = 90",
+                                    "qd_limit_deg_s = 90\nqd_max_deg_s = 90",  # the issue's case: 3.6x the rating
+                                    "qd_limit_deg_s = 30\nqd_max_deg_s = 25.5"])
+def test_a_speed_above_the_rating_is_refused_naming_value_rating_and_source(tmp_path: Path, safety: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load(_toml(tmp_path, safety))
+    msg = str(info.value)
+    key, value = safety.splitlines()[-1].split(" = ")
+    assert f"safety.{key} = {value} deg/s is above the arm's rating, 25 deg/s" in msg
+    assert f'joint q0: <limit velocity="0.436332"> rad/s in {URDF_PATH}' in msg
+    assert "allow_beyond_rating = true" in msg
+
+
+def test_the_override_lets_it_start_and_says_what_is_beyond(tmp_path: Path) -> None:
+    cfg = load(_toml(tmp_path, "qd_limit_deg_s = 90\nqd_max_deg_s = 90\nallow_beyond_rating = true"))
+    assert cfg.safety.allow_beyond_rating and cfg.safety.qd_max_deg_s == 90
+    warning = beyond_rating(cfg)
+    assert warning is not None and "90 deg/s, beyond the arm's rating" in warning and "q3 25" in warning
+    # the override alone changes nothing; within the rating nothing is beyond it
+    assert beyond_rating(load(_toml(tmp_path, "allow_beyond_rating = true"))) is None
+    assert beyond_rating(load(_toml(tmp_path, "qd_max_deg_s = 20"))) is None
+    # qd_max above the (default 25) qd_limit stays refused: the message says to raise both
+    with pytest.raises(ConfigError, match=r"must be in \(0, 25\] \(safety.qd_limit_deg_s\), not 90: raise"):
+        load(_toml(tmp_path, "qd_max_deg_s = 90\nallow_beyond_rating = true"))
+
+
+def test_the_rating_comes_from_the_configured_urdf(tmp_path: Path) -> None:
+    text = URDF_PATH.read_text(encoding="utf-8").replace(f'velocity="{math.radians(25.0)!r}"', 'velocity="0.2"')
+    (tmp_path / "slow.urdf").write_text(text, encoding="utf-8")  # 11.46 deg/s
+    with pytest.raises(ConfigError, match=r"qd_max_deg_s = 25 deg/s is above the arm's rating, 11.4592 deg/s"):
+        load(_toml(tmp_path, 'qd_max_deg_s = 25\n[robot]\nurdf = "slow.urdf"'))
+    assert load(_toml(tmp_path, 'qd_max_deg_s = 10\nqd_limit_deg_s = 10\n[robot]\nurdf = "slow.urdf"'))
+    (tmp_path / "unrated.urdf").write_text(text.replace('velocity="0.2"', ""), encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"robot.urdf: .*unrated.urdf: joint 'q0': the rated speed"):
+        load(_toml(tmp_path, '[robot]\nurdf = "unrated.urdf"'))
+    # arm7's own rating (1.2 rad/s = 68.8 deg/s) admits 25 deg/s
+    assert load(ROOT / "examples" / "arm7" / "config.toml").safety.qd_max_deg_s == 25.0
+
+
+def test_jamesd_exits_2_on_a_speed_above_the_rating(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "jamesd.cli", "--print-config", "--config",
+                        str(_toml(tmp_path, "qd_limit_deg_s = 90\nqd_max_deg_s = 90"))],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "qd_max_deg_s = 90 deg/s is above the arm's rating, 25 deg/s" in r.stderr, r.stderr
+
+
+def test_jamesd_with_the_override_starts_and_warns_about_the_rating(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from tests.zenoh_helpers import endpoint, free_port
+
+    site = _toml(tmp_path, "qd_limit_deg_s = 90\nqd_max_deg_s = 90\nallow_beyond_rating = true")
+    r = subprocess.run([sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--no-status", "--config",
+                        str(site), "--zenoh-listen", endpoint(free_port()), "--duration", "1"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    warning = [ln for ln in r.stderr.splitlines() if "WARNING" in ln and "rating" in ln]
+    assert warning and "joint speeds up to 90 deg/s, beyond the arm's rating" in warning[0], r.stderr

@@ -4,6 +4,7 @@ monitor reads the state; the daemon listens only where the profile says (wall cl
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -151,3 +152,41 @@ def test_only_vision_moves_the_arm(tmp_path: Path, variant: str) -> None:
         assert "stop command" in err
     finally:
         stop_all(daemon, router)
+
+
+def test_a_config_file_in_the_toml_listens_only_where_it_says(tmp_path: Path) -> None:
+    """[zenoh] config_file = the profile's daemon.json5 on another port: nothing listens on 7447 (the default
+    loopback listener is not added, as it was), the explicit --zenoh-listen endpoints are."""
+    from jamesd import cli
+    from jamesd.config import load
+    from jamesd.io.zenoh import make_config
+
+    port = free_port()
+    d = tmp_path / "secure"
+    assert make_credentials(d, "--port", str(port)).returncode == 0
+    site = tmp_path / "site.toml"
+    site.write_text(f'[zenoh]\nconfig_file = "{d / "daemon.json5"}"\n')
+    cfg = load(site)
+    assert cfg.zenoh.listen == ()
+    assert json.loads(make_config(cfg.zenoh).get_json("listen/endpoints")) == [endpoint(port)]
+    extra = endpoint(free_port())
+    args = cli.build_parser().parse_args(["--config", str(site), "--zenoh-listen", extra])
+    zc = cli.resolve_config(args).zenoh
+    assert json.loads(make_config(zc).get_json("listen/endpoints")) == [endpoint(port), extra]
+    explicit = tmp_path / "explicit.toml"
+    explicit.write_text(f'[zenoh]\nconfig_file = "{d / "daemon.json5"}"\nlisten = ["{extra}"]\n')
+    assert load(explicit).zenoh.listen == (extra,)
+
+    daemon = subprocess.Popen([sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--no-status",
+                               "--config", str(site), "--duration", "60"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        with client_when_up(d / "monitor.json5", daemon) as monitor:
+            st = monitor.wait_state(lambda s: s["mode"] == "active", 60.0)
+            assert st is not None
+            assert listening_ports(daemon.pid) == {port}
+        daemon.terminate()
+        assert daemon.wait(15) == 0
+        assert f"Zenoh listening on {endpoint(port)}" in daemon.communicate()[1]
+    finally:
+        stop_all(daemon)

@@ -18,6 +18,10 @@ class RatingError(ValueError):
     """The URDF does not state a usable rating for a joint (missing, not a number, not positive)."""
 
 
+class MissingJointError(RatingError):
+    """The URDF cannot be read, or has no joint of that name (a mismatch the kinematics reports at start-up)."""
+
+
 @dataclass(frozen=True)
 class JointRating:
     """One joint's rated limits from the URDF's ``<limit effort velocity>``.
@@ -73,20 +77,21 @@ def _number(joint: str, limit: ET.Element, key: str, source: str) -> float:
 def arm_rating(urdf: str | Path, names: Sequence[str]) -> ArmRating:
     """The rating of the joints ``names`` (in that order) from the URDF file ``urdf``.
 
-    Raises :class:`RatingError` naming the file and the joint when a joint is absent, has no ``<limit>``, or its
-    ``velocity`` is missing, not finite or not positive (an arm without a rated speed cannot be checked).
+    Raises :class:`RatingError` naming the file and the joint when a joint has no ``<limit>``, or its ``velocity``
+    is missing, not finite or not positive (an arm without a rated speed cannot be checked), and
+    :class:`MissingJointError` when the file cannot be read or has no such joint.
     """
     source = str(urdf)
     try:
         root = ET.parse(urdf).getroot()
     except (OSError, ET.ParseError) as exc:
-        raise RatingError(f"cannot read the robot description {source}: {exc}") from None
+        raise MissingJointError(f"cannot read the robot description {source}: {exc}") from None
     found = {j.get("name", ""): j for j in root.iter("joint")}
     out = []
     for name in names:
         joint = found.get(name)
         if joint is None:
-            raise RatingError(f"{source}: no joint {name!r} (the configuration's robot.joints name it)")
+            raise MissingJointError(f"{source}: no joint {name!r} (the configuration's robot.joints name it)")
         limit = joint.find("limit")
         if limit is None:
             raise RatingError(f"{source}: joint {name!r} has no <limit>, so no rated speed (<limit velocity>, rad/s)")
