@@ -101,12 +101,14 @@ def _fmt3(v: Sequence[float] | None) -> str:
 
 
 def _deg(a: np.ndarray) -> list[float]:
-    return [float(v) * _DEG for v in a]
+    """Joint values (rad, rad/s) as the state message's degrees."""
+    return [v * _DEG for v in a.tolist()]
 
 
 def _vec(a: np.ndarray) -> list[float] | None:
     """A 3-vector for the state message, nil when not computed (NaN)."""
-    return None if math.isnan(a[0]) else [float(v) for v in a]
+    v = a.tolist()
+    return None if math.isnan(v[0]) else v
 
 
 class Daemon:
@@ -415,14 +417,14 @@ class Daemon:
         m["x_ref"] = _vec(out.x_ref)
         m["xd_ref"] = _vec(out.xd_ref)
         p = target.newest
-        m["target"] = None if p is None else [float(v) for v in p]
+        m["target"] = None if p is None else p.tolist()
         m["err"] = None if p is None or x is None else float(math.dist(m["target"], x))
         m["target_seq"] = target.seq if p is not None else None
         m["reachable"] = out.reachable
         m["saturated"] = out.saturated
         m["late_us"] = clock.late_ns * 1e-3
         m["phase_us"] = clock.last_phase_us  # the previous tick's (this one is not finished)
-        m["control_us"] = [float(v) for v in out.phase_us]
+        m["control_us"] = out.phase_us.tolist()
         st = clock.stats
         m["overruns"] = st.overruns
         m["skipped"] = st.skipped

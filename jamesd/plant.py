@@ -172,7 +172,7 @@ class HardwarePlant:
         fb = self._fb
         fb.q[:] = st.q
         fb.qd[:] = st.qdot
-        fb.age_s = float(np.max(st.position_age_s)) if len(st.position_age_s) else math.inf
+        fb.age_s = max(st.position_age_s.tolist(), default=math.inf)
         fb.fault = self._watchdog(st)
         return fb
 
@@ -180,26 +180,27 @@ class HardwarePlant:
         """The first failing feedback watchdog, in priority order, as a message (None when healthy)."""
         robot = self.cfg.robot
         limit = self.feedback_timeout_s
-        for b, age in zip(st.boards, st.position_age_s, strict=True):
+        for b, age in zip(st.boards, st.position_age_s.tolist(), strict=True):
             if not age <= limit:  # NaN fails too
                 return f"board {b}: no position feedback for {age * 1e3:.0f} ms (limit {limit * 1e3:.0f} ms)"
         tables = self.driver.tables
-        for i, bits in enumerate(st.fault):
+        for i, bits in enumerate(st.fault.tolist()):
             if bits:
                 j = robot.joints[i]
                 return f"board {j.board} axis {j.channel} ({j.name}): fault {axis_fault_names(bits, tables)}"
-        for b, reports, byte0 in zip(st.boards, st.status_reports, st.status_byte0, strict=True):
+        for b, reports, byte0 in zip(st.boards, st.status_reports.tolist(), st.status_byte0.tolist(), strict=True):
             if reports:
-                return f"board {b}: {_status_event(int(byte0))}"
-        for i, stalled in enumerate(st.stalled):
+                return f"board {b}: {_status_event(byte0)}"
+        for i, stalled in enumerate(st.stalled.tolist()):
             if stalled:
                 j = robot.joints[i]
                 return (f"board {j.board} axis {j.channel} ({j.name}): stalled, PID output at full PWM without the "
                         "encoder moving (stuck encoder or blocked joint)")
-        for b, can_status, board_status in zip(st.boards, st.can_status, st.board_status, strict=True):
-            if is_bus_off(can_status, tables):
+        for b, can_status, board_status in zip(st.boards, st.can_status.tolist(), st.board_status.tolist(),
+                                               strict=True):
+            if can_status and is_bus_off(can_status, tables):
                 return f"board {b}: CAN bus-off"
-            if is_over_temperature(board_status, tables):
+            if board_status and is_over_temperature(board_status, tables):
                 return f"board {b}: over-temperature"
         return None
 

@@ -492,9 +492,8 @@ class BoardDriver:
         """The stall watchdog (:data:`STALL_S`); sets ``feedback.stalled`` (latched)."""
         fb = self.feedback
         since = self._sat_since
-        for i in range(len(since)):
-            ticks = int(fb.ticks[i])
-            if abs(fb.pid[i]) < self._stall_pwm[i]:  # not saturated
+        for i, (pid, ticks) in enumerate(zip(fb.pid.tolist(), fb.ticks.tolist(), strict=True)):
+            if abs(pid) < self._stall_pwm[i]:  # not saturated
                 since[i] = None
             elif since[i] is None or abs(ticks - self._sat_ticks[i]) > self._stall_ticks[i]:  # (re)starts here
                 since[i] = now
@@ -513,8 +512,8 @@ class BoardDriver:
         """
         if not self.enabled:
             return 0
-        q_rad = [float(v) for v in q]
-        qdot_rad_s = [float(v) for v in qdot]
+        q_rad = np.asarray(q, dtype=float).tolist()
+        qdot_rad_s = np.asarray(qdot, dtype=float).tolist()
         for i in range(len(q_rad)):
             if not (math.isfinite(q_rad[i]) and math.isfinite(qdot_rad_s[i])):
                 self.bad_commands += 1
@@ -533,7 +532,7 @@ class BoardDriver:
     def _position_moves(self, q: list[float], qdot: list[float]) -> list[can.Message]:
         """POSITION_MOVE per joint for finite ``q`` (rad) and ``qdot`` (rad/s)."""
         look = self.lookahead_s
-        ticks = self.feedback.ticks
+        ticks = self.feedback.ticks.tolist()
         targets, speeds = [], []
         for i in range(len(q)):
             a = self._ticks_per_rad[i]
@@ -541,7 +540,7 @@ class BoardDriver:
             # clamped to Table I; a NaN (impossible for finite q and qdot) fails the comparison and takes the minimum
             target = min(target, self._max_ticks[i]) if target >= self._min_ticks[i] else self._min_ticks[i]
             targets.append(target)
-            speeds.append(max(abs(qdot[i] * a), abs(target - int(ticks[i])) / look))  # ticks/s
+            speeds.append(max(abs(qdot[i] * a), abs(target - ticks[i]) / look))  # ticks/s
         speeds = self._cap_speeds(speeds)
         codec = self.codec
         return [codec.position_move(board, ch, target, codec.position_move_speed(speed * self._replan_factor(v)))

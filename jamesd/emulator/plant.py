@@ -45,6 +45,9 @@ class _SteppingBus:
     def __getattr__(self, name: str) -> object:  # send, close, channel_name, last_error, ... of the real bus
         return getattr(self._bus, name)
 
+    def send(self, msg: can.Message, timeout: float | None = 0.0) -> bool:  # every tick: not via __getattr__
+        return self._bus.send(msg, timeout)
+
     def recv(self, timeout: float | None = 0.0) -> can.Message | None:
         msg = self._bus.recv(0.0)
         if msg is not None or not timeout:
