@@ -233,3 +233,62 @@ def test_reset_takes_the_measured_velocity_and_deactivate_restarts_from_the_hand
     net = _net()
     assert planner.active and np.abs(x_ref - hand).max() <= 0.5 * net.U * 0.01**2 + 1e-15
     assert np.abs(xd_ref).max() <= net.U * 0.01 + 1e-15
+
+
+def test_a_new_target_is_planned_on_at_once_and_then_every_planner_step_again() -> None:
+    """new_target=True between planner steps: μ0 is evaluated at that tick on the new target, and from there the
+    reference follows the trained discrete dynamics (holds of exactly dt) from the state it had; a moving target's
+    next sample (new_target=False) waits for the planner step."""
+    net = _net()
+    period = 0.005
+    n = round(net.dt / period)
+    planner = ReferencePlanner(net, period, resync_m=10.0)
+    planner.reset(np.array([0.05, 0.02, -0.04]))
+    first = np.array([0.25, -0.1, 0.3])
+    for _ in range(n + 1):  # one planner step and one tick into the next
+        planner.step(first, planner.x_ref.copy())
+    assert planner.planner_steps == 2
+    planner.step(first + 0.001, planner.x_ref.copy())  # the next sample of a path: no evaluation
+    assert planner.planner_steps == 2 and planner.replans == 0
+    target = np.array([0.1, 0.2, -0.1])
+    xi = np.zeros((1, 6))
+    xi[0, POS] = target - planner.x_ref
+    xi[0, VEL] = -planner.xd_ref
+    planner.step(target, planner.x_ref.copy(), new_target=True)
+    assert planner.planner_steps == 3 and planner.replans == 1
+    u = net.mu(0, xi)
+    np.testing.assert_allclose(planner.u, u[0], atol=1e-12)
+    xi = step(xi, u, net.dt)
+    for _ in range(n - 1):  # the rest of the fresh planner step
+        x_ref, xd_ref = planner.step(target, planner.x_ref.copy())
+    np.testing.assert_allclose(x_ref, target - xi[0, POS], atol=1e-12)
+    np.testing.assert_allclose(xd_ref, -xi[0, VEL], atol=1e-12)
+    assert planner.planner_steps == 3
+    for _ in range(3):
+        u = net.mu(0, xi)
+        xi = step(xi, u, net.dt)
+        for _ in range(n):
+            x_ref, xd_ref = planner.step(target, planner.x_ref.copy(), new_target=False)
+        np.testing.assert_allclose(planner.u, u[0], atol=1e-12)
+        np.testing.assert_allclose(x_ref, target - xi[0, POS], atol=1e-12)
+    assert planner.planner_steps == 6 and planner.replans == 1
+
+
+def test_the_target_velocity_enters_xi() -> None:
+    """ξ's velocity part is the target's velocity minus ẋ*: a reference at rest on a target moving at v is
+    accelerated along v (the still-target ξ would give u = μ0(0))."""
+    net = _reach_net()
+    planner = ReferencePlanner(net, 0.01, resync_m=10.0)
+    x0 = np.array([0.25, -0.15, -0.05])
+    planner.reset(x0)
+    v = np.array([0.0, 0.03, 0.0])
+    planner.step(x0, x0, v)
+    still = ReferencePlanner(net, 0.01, resync_m=10.0)
+    still.reset(x0)
+    still.step(x0, x0)
+    assert planner.u[1] - still.u[1] > 0.0
+    assert abs(planner.u[1] - still.u[1]) > 10 * max(abs(planner.u[0] - still.u[0]), abs(planner.u[2] - still.u[2]))
+    bad = ReferencePlanner(net, 0.01, resync_m=10.0)
+    bad.reset(x0)
+    bad.step(x0, x0, np.array([math.nan, 0.0, 0.0]))  # a non-finite velocity is taken as still
+    np.testing.assert_array_equal(bad.u, still.u)

@@ -1,10 +1,18 @@
 """The online receding-horizon reference generator: x*, ẋ* driven toward the target by u_t = μ_0(ξ_t).
 
 Every planner step (dt of the weights file) the RH law evaluates the first stage network on
-ξ = [target − x*, 0 − ẋ*] (paper order ``[dx, dvx, dy, dvy, dz, dvz]``, the target assumed still) and holds the
+ξ = [target − x*, ẋ_target − ẋ*] (paper order ``[dx, dvx, dy, dvy, dz, dvz]``; the target's velocity from the
+controller's target tracker, 0 for a still target) and holds the
 Cartesian acceleration u (m/s²) for dt. The reference (x*, ẋ*) is integrated exactly at every loop tick under that
 zero-order hold, so a loop period that divides dt reproduces the trained discrete dynamics exactly and one weights
 file serves every such period.
+
+A new target (``step(..., new_target=True)``: a jump, not the next sample of a moving target's path) is planned
+on at the tick it arrives instead of at the next planner step: μ0 is evaluated then and the planner-step grid
+restarts there. The hold it interrupts lasted a whole number of ticks, less than dt; every hold after it lasts
+exactly dt again and starts from an exact state of the reference, so from the new target on the reference is a
+trajectory of the trained discrete dynamics (x⁺ = x + dt ẋ + dt²/2 u, ẋ⁺ = ẋ + dt u) — only the grid's phase
+moved. The decision depends on the inputs only, so a replay reproduces it.
 
 Anti wind-up: the reference starts from the measured hand on activation (:meth:`ReferencePlanner.reset`) and is
 re-synced to it whenever the measured hand is farther than ``resync_m`` from the reference (arm blocked, at a
@@ -42,7 +50,7 @@ class ReferencePlanner:
 
     Counters (ints, for the status line): ``planner_steps`` (μ_0 evaluations), ``resyncs``, ``bad_targets``
     (non-finite targets ignored), ``clipped`` (planner steps whose ξ left the trained box), ``speed_capped``
-    (control components zeroed by the speed cap).
+    (control components zeroed by the speed cap), ``replans`` (planner steps restarted early on a new target).
     """
 
     def __init__(self, net: Network, period_s: float, resync_m: float) -> None:
@@ -67,6 +75,7 @@ class ReferencePlanner:
         self._tmp = np.zeros(NU)
         self._target = np.zeros(NU)  # last valid target (m)
         self._has_target = False
+        self._target_vel = np.zeros(NU)  # the target's velocity (m/s; 0: still)
         self._tick = 0  # ticks since the last μ_0 evaluation
         self.active = False
         self.planner_steps = 0
@@ -74,6 +83,7 @@ class ReferencePlanner:
         self.bad_targets = 0
         self.clipped = 0
         self.speed_capped = 0
+        self.replans = 0
 
     def reset(self, x: np.ndarray, xd: np.ndarray | None = None) -> None:
         """Start (or restart) the reference at the measured hand position x [3] (m) and velocity xd [3] (m/s,
@@ -91,11 +101,17 @@ class ReferencePlanner:
         """Stop planning; the next :meth:`step` re-activates from the measured hand."""
         self.active = False
 
-    def step(self, target: np.ndarray, x_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, target: np.ndarray, x_meas: np.ndarray, target_velocity: np.ndarray | None = None, *,
+             new_target: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """One loop tick: returns (x* [3] m, ẋ* [3] m/s) at the end of this tick (``x_ref``, ``xd_ref``).
 
-        ``target`` [3] (m) is the newest target position, ``x_meas`` [3] (m) the measured hand. The returned arrays
-        are this object's buffers, overwritten next tick; ``u`` holds the acceleration of this tick.
+        ``target`` [3] (m) is the newest target position, ``x_meas`` [3] (m) the measured hand,
+        ``target_velocity`` [3] (m/s) the target's velocity (None: still): ξ's velocity part is then the target's
+        velocity minus ẋ*, the paper's ξ for a moving target (Remark 1). ``new_target``: this tick's target is a
+        new one (a jump, not the next sample of a moving target's path): μ0 is evaluated on it at this tick, and
+        the planner step restarts there (see :meth:`_plan`), instead of waiting up to one planner step. The
+        returned arrays are this object's buffers, overwritten next tick; ``u`` holds the acceleration of this
+        tick.
         """
         if not self.active:
             self.reset(x_meas)
@@ -106,8 +122,15 @@ class ReferencePlanner:
         if np.all(np.isfinite(target)):
             self._target[:] = target
             self._has_target = True
+            if new_target and self._tick != 0:  # a new target: plan on it now, a fresh planner step from here
+                self._tick = 0
+                self.replans += 1
         else:
             self.bad_targets += 1
+        if target_velocity is not None and np.all(np.isfinite(target_velocity)):
+            self._target_vel[:] = target_velocity
+        else:
+            self._target_vel.fill(0.0)
         if self._tick == 0:
             self._plan()
         # Exact zero-order-hold integration over one tick h: x* += h ẋ* + h²/2 u, ẋ* += h u.
@@ -121,13 +144,14 @@ class ReferencePlanner:
         return self.x_ref, self.xd_ref
 
     def _plan(self) -> None:
-        """One planner step: u = μ_0(ξ), ξ = [target − x*, −ẋ*] clipped to the trained box, then the speed cap."""
+        """One planner step: u = μ_0(ξ), ξ = [target − x*, ẋ_target − ẋ*] clipped to the trained box, then the
+        speed cap."""
         xi = self._xi
         if self._has_target:
             np.subtract(self._target, self.x_ref, out=self._xi_pos)
         else:  # no valid target yet: hold still where the reference is
             self._xi_pos.fill(0.0)
-        np.negative(self.xd_ref, out=self._xi_vel)
+        np.subtract(self._target_vel, self.xd_ref, out=self._xi_vel)
         if np.any(np.abs(xi) > self._box):  # outside the trained box (NaN compares False): clip to it
             np.clip(xi, -self._box, self._box, out=xi)
             self.clipped += 1
