@@ -18,12 +18,12 @@ from typing import TYPE_CHECKING, TextIO
 
 from jamesd import __version__
 from jamesd.config import Config, beyond_rating
-from jamesd.control.controller import Controller
+from jamesd.control.controller import Controller, PlannerWeights
 from jamesd.control.kinematics import ArmKinematics, KinematicsError
 from jamesd.daemon import Daemon, StartupError
 from jamesd.io.recorder import Recorder, sha256_file
 from jamesd.loop import LoopStats, RateClock, SimulatedTime
-from jamesd.planner import network
+from jamesd.planner import joint, network
 from jamesd.plant import HardwarePlant
 
 if TYPE_CHECKING:
@@ -60,22 +60,40 @@ class RunOptions:
     virtual_channel: str | None = None
 
 
-def weights_path(cfg: Config) -> Path:
-    """The planner weights file the configuration names (default: the packaged ``reach`` weights)."""
-    return Path(cfg.planner.weights) if cfg.planner.weights else network.DEFAULT_WEIGHTS
+def weights_path(cfg: Config) -> Path | None:
+    """The weights file of the configured planner (default: the packaged ``reach`` weights for ``cartesian``,
+    ``joint_reach_rh.npz`` for ``joint``); None for ``ik``, which has none."""
+    p = cfg.planner
+    if p.kind == "joint":
+        return Path(p.joint_weights) if p.joint_weights else joint.DEFAULT_WEIGHTS
+    if p.kind == "ik":
+        return None
+    return Path(p.weights) if p.weights else network.DEFAULT_WEIGHTS
 
 
-def load_weights(cfg: Config) -> network.Network:
-    """The configured planner weights, validated against the loop period; StartupError naming the problem."""
+def load_weights(cfg: Config) -> PlannerWeights:
+    """The configured planner's weights, validated against the loop period (and for ``joint`` the arm); None for
+    ``ik``; StartupError naming the problem."""
+    path = weights_path(cfg)
+    if path is None:
+        return None
+    if cfg.planner.kind == "joint":
+        try:
+            net = joint.load(path)
+            joint.check_arm(net, cfg.robot)
+            joint.ticks_per_step(net.dt, cfg.loop.period_ms * 1e-3)
+            return net
+        except (joint.JointWeightsError, OSError) as exc:
+            raise StartupError(f"joint planner weights: {exc}") from None
     try:
-        net = network.load(weights_path(cfg), cfg.loop.period_ms * 1e-3)
-        network.require_certified(net, cfg.planner.allow_uncertified, str(weights_path(cfg)))
+        net = network.load(path, cfg.loop.period_ms * 1e-3)
+        network.require_certified(net, cfg.planner.allow_uncertified, str(path))
         return net
     except network.WeightsError as exc:
         raise StartupError(f"planner weights: {exc}") from None
 
 
-def build_controller(cfg: Config, net: network.Network, hold_s: float, *, timed: bool = True) -> Controller:
+def build_controller(cfg: Config, net: PlannerWeights, hold_s: float, *, timed: bool = True) -> Controller:
     """The controller for ``cfg`` with weights ``net``; ``hold_s`` is the plant's command hold time (s).
 
     ``timed``: give it the stopwatch for its per-phase times (``time.perf_counter_ns``). StartupError if the
@@ -100,7 +118,9 @@ def open_recorder(cfg: Config, opts: RunOptions, channel: str) -> Recorder | Non
     try:
         return Recorder(opts.record_dir, cfg, {
             "argv": list(opts.argv), "version": __version__, "virtual": opts.virtual,
-            "period_ms": cfg.loop.period_ms, "weights": str(weights), "weights_sha256": sha256_file(weights),
+            "period_ms": cfg.loop.period_ms, "planner": cfg.planner.kind,
+            "weights": None if weights is None else str(weights),
+            "weights_sha256": None if weights is None else sha256_file(weights),
             "can": {"interface": "virtual" if opts.virtual else cfg.can.interface, "channel": channel},
         }, can_channel=channel)
     except OSError as exc:

@@ -238,18 +238,44 @@ class SafetyConfig:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """The receding-horizon neural planner.
+    """The planner: how the reference toward the target is made (docs/planner.md).
 
     Attributes:
-        weights: path of the weights file (.npz); empty = the packaged default (``reach_rh.npz``).
-        resync_distance_m: re-sync the reference to the measured hand when they are farther apart (m).
+        kind: ``cartesian``: the paper's receding-horizon neural planner in Cartesian space (``weights``) and CLIK;
+            ``joint``: the joint-space neural planner of the paper's Remark 4 (``joint_weights``), no CLIK;
+            ``ik``: a goal posture by inverse kinematics (the one that needs the smallest largest joint motion)
+            and a straight joint-space move to it, the slowest joint at the speed bound (``ik_*``), no CLIK.
+        weights: the ``cartesian`` planner's weights file (.npz); empty = the packaged default (``reach_rh.npz``).
+        joint_weights: the ``joint`` planner's weights file (.npz); empty = the packaged ``joint_reach_rh.npz``.
+        resync_distance_m: re-sync the Cartesian reference to the measured hand when they are farther apart (m).
         allow_uncertified: run weights whose certificate fails the acceptance limits of weights/README.md, or
             that have none (experiments only; the default refuses them at start-up).
+        ik_accel_deg_s2: the ``ik`` move's acceleration bound, per joint (deg/s²).
+        ik_jerk_deg_s3: its jerk bound, per joint (deg/s³).
+        ik_evaluations_per_tick: kinematics evaluations of the goal-posture search per tick (its work bound).
+        ik_feedback: the ``ik`` move's gain on the planned minus the measured posture (1/s).
+        target_window_s: the target's velocity is the slope of its samples of the last this many seconds (s).
+        target_jump_m: a target sample this far from where the previous ones predicted it is a new target (m).
+        target_timeout_s: without a new target sample for this long the target is taken as still (s).
+        target_speed_max_m_s: the target's estimated speed is capped at this (m/s).
     """
 
+    kind: str = "cartesian"
     weights: str = ""
+    joint_weights: str = ""
     resync_distance_m: float = 0.05
     allow_uncertified: bool = False
+    ik_accel_deg_s2: float = 400.0
+    ik_jerk_deg_s3: float = 4000.0
+    ik_evaluations_per_tick: int = 4
+    ik_feedback: float = 5.0
+    target_window_s: float = 0.25
+    target_jump_m: float = 0.02
+    target_timeout_s: float = 0.25
+    target_speed_max_m_s: float = 0.2
+
+
+PLANNER_KINDS = ("cartesian", "joint", "ik")
 
 
 @dataclass(frozen=True)
@@ -456,6 +482,7 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("clik.null_gain: must be >= 0")
     if c.null_projector not in ("exact", "damped"):
         raise ConfigError(f"clik.null_projector: must be exact or damped, not {c.null_projector!r}")
+    _validate_planner(cfg.planner)
     lp = cfg.loop
     if not 5.0 <= lp.period_ms <= 20.0:
         raise ConfigError(f"loop.period_ms: must be within 5..20 ms, not {lp.period_ms}")
@@ -486,6 +513,19 @@ def validate(cfg: Config) -> Config:
     if not z.prefix or z.prefix.startswith("/") or z.prefix.endswith("/"):
         raise ConfigError(f"zenoh.prefix: not a valid key prefix: {z.prefix!r}")
     return cfg
+
+
+def _validate_planner(p: PlannerConfig) -> None:
+    if p.kind not in PLANNER_KINDS:
+        raise ConfigError(f"planner.kind: must be one of {', '.join(PLANNER_KINDS)}, not {p.kind!r}")
+    for name in ("resync_distance_m", "ik_accel_deg_s2", "ik_jerk_deg_s3", "target_window_s", "target_jump_m",
+                 "target_timeout_s", "target_speed_max_m_s"):
+        if not getattr(p, name) > 0:
+            raise ConfigError(f"planner.{name}: must be > 0")
+    if p.ik_feedback < 0:
+        raise ConfigError("planner.ik_feedback: must be >= 0")
+    if not 1 <= p.ik_evaluations_per_tick <= 50:
+        raise ConfigError(f"planner.ik_evaluations_per_tick: must be 1..50, not {p.ik_evaluations_per_tick}")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -586,7 +626,7 @@ def _merge_joints(items: list[Any], key: str, base: tuple[JointConfig, ...]) -> 
 
 
 # Configuration keys that name a file: a relative path is relative to the configuration file's directory.
-PATH_KEYS = (("robot", "urdf"), ("planner", "weights"), ("zenoh", "config_file"))
+PATH_KEYS = (("robot", "urdf"), ("planner", "weights"), ("planner", "joint_weights"), ("zenoh", "config_file"))
 
 
 def _resolve_paths(table: dict[str, Any], base_dir: Path) -> dict[str, Any]:

@@ -344,8 +344,10 @@ class Daemon:
             self._enter_fault(fb.fault)
         clock.mark(0)
         # -- control
-        inp = TickInput(q=fb.q, qd=fb.qd, target=link.target.newest, dt=self.period_s * (1 + skipped),
-                        mode=self._control_mode())
+        tgt = link.target
+        inp = TickInput(q=fb.q, qd=fb.qd, target=tgt.newest, dt=self.period_s * (1 + skipped),
+                        mode=self._control_mode(),
+                        target_time=tgt.stamp if tgt.stamp is not None else tgt.received_ns * 1e-9)
         out = self.controller.update(inp)
         self.last_input, self.last_output = inp, out
         if out.fault is not None and self.mode != Mode.FAULT:

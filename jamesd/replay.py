@@ -104,7 +104,8 @@ def replay(directory: str | Path, cfg: Config) -> ReplayReport:
         i = rec["in"]
         target = None if i["target"] is None else np.asarray(i["target"], dtype=float)
         out = ctl.update(TickInput(q=np.asarray(i["q"], dtype=float), qd=np.asarray(i["qd"], dtype=float),
-                                   target=target, dt=float(i["dt"]), mode=ControlMode(i["mode"])))
+                                   target=target, dt=float(i["dt"]), mode=ControlMode(i["mode"]),
+                                   target_time=i.get("target_time")))
         report.ticks += 1
         if not _compare(int(rec["tick"]), rec["out"], tick_output_record(out), report):
             report.differing += 1

@@ -138,3 +138,24 @@ def test_a_target_just_outside_the_limits_ends_at_the_nearest_reachable_point(ne
     q, _ = _run(ctl, q0, target, 1500)
     assert np.all(q >= ctl.q_min - 1e-9) and np.all(q <= ctl.q_max + 1e-9)
     assert np.linalg.norm(ctl.kin.fk(q) - nearest) < 0.002
+
+
+def test_a_new_target_is_planned_on_at_the_tick_it_arrives(net) -> None:
+    """A jump to a new target between planner steps: μ0 is evaluated on it at that tick (issue 13's latency),
+    the next sample of the same target waits for the next planner step."""
+    ctl = _controller(net)
+    q0 = np.radians(CFG.robot.start_q_deg)
+    ctl.reset(q0)
+    a = ctl.kin.fk(q0)
+    b = a + np.array([0.0, 0.05, 0.0])
+    step = ctl.planner.ticks_per_step
+    assert step >= 2
+    for k in range(2 * step + 1):  # the first target, then one tick into a planner step
+        ctl.update(TickInput(q=q0, qd=np.zeros(4), target=a, dt=DT, mode=ControlMode.ACTIVE, target_time=k * DT))
+    before = ctl.planner.planner_steps
+    ctl.update(TickInput(q=q0, qd=np.zeros(4), target=b, dt=DT, mode=ControlMode.ACTIVE,
+                         target_time=(2 * step + 1) * DT))
+    assert ctl.planner.planner_steps == before + 1 and ctl.planner.replans == 1
+    ctl.update(TickInput(q=q0, qd=np.zeros(4), target=b, dt=DT, mode=ControlMode.ACTIVE,
+                         target_time=(2 * step + 2) * DT))
+    assert ctl.planner.planner_steps == before + 1

@@ -3,8 +3,13 @@
 One tick, in one direction (docs/architecture.md)::
 
     q, qd ──> kinematics: hand x, Jacobian J
-    target, x ──> planner: reference x*, x*dot (receding-horizon law u = μ0(ξ), zero-order hold)
-    x*, x*dot, x, J, q ──> CLIK with the safety layer's per-joint velocity intervals ──> qdot*
+    target samples ──> target tracker: the target's position and velocity now (jamesd.planner.target)
+    plan, by ``planner.kind``:
+      cartesian: target, x ──> reference x*, x*dot (receding-horizon law u = μ0(ξ), ZOH)
+                 x*, x*dot, x, J, q ──> CLIK with the safety layer's per-joint velocity intervals ──> qdot*
+      joint:     q, target ──> qdot* (the joint-space network of Remark 4); x*, x*dot its forward kinematics
+      ik:        target ──> goal posture (minimax IK) ──> straight joint move at the speed bound ──> qdot*;
+                 x*, x*dot the forward kinematics of the planned joint motion
     q, qdot* ──> safety: limit clamp, ±qd_max saturation ──> safe qdot
     safe qdot ──> joint reference q_ref (integrated, kept near the measured q) ──> JointCommand for the plant
     target, q ──> reachability: does any posture inside the joint limits put the hand within 2 mm?
@@ -36,8 +41,15 @@ from jamesd.config import Config
 from jamesd.control.clik import CLIK
 from jamesd.control.kinematics import ArmKinematics
 from jamesd.control.safety import SafetyLayer
+from jamesd.planner import joint
 from jamesd.planner.network import Network
+from jamesd.planner.posture import PosturePlanner
 from jamesd.planner.rh import ReferencePlanner
+from jamesd.planner.target import TargetTracker
+
+PlannerWeights = Network | joint.JointNetwork | None
+"""What the configured planner needs (``compose.load_weights``): Cartesian weights, joint weights, or nothing
+(``ik``)."""
 
 CONTROL_PHASES: tuple[str, ...] = ("kinematics", "plan", "clik", "safety", "reach")
 """The controller's phases, in order (:attr:`TickOutput.phase_us`)."""
@@ -71,6 +83,9 @@ class TickInput:
         target: the newest valid target [3] (m, base frame), or None before the first.
         dt: time since the previous tick (s): the loop period times (1 + periods skipped).
         mode: :class:`ControlMode`.
+        target_time: the time of the target sample (s): its message's ``stamp`` when it has one, else when it
+            arrived (the loop's clock); a new value is a new sample (the target tracker estimates the target's
+            velocity from them). None: unknown (the tracker then uses its own tick clock).
     """
 
     q: np.ndarray
@@ -78,6 +93,7 @@ class TickInput:
     target: np.ndarray | None
     dt: float
     mode: ControlMode
+    target_time: float | None = None
 
 
 @dataclass
@@ -114,12 +130,14 @@ class TickOutput:
 
 
 class Controller:
-    """Kinematics, planner, CLIK, safety and the joint reference of one arm, stepped by :meth:`update`.
+    """Kinematics, target tracker, planner (CLIK for the Cartesian one), safety and the joint reference of one arm,
+    stepped by :meth:`update`.
 
     Args:
-        cfg: the configuration (robot, clik, safety, planner, loop sections).
-        net: the validated planner weights (:func:`jamesd.planner.network.load`).
-        period_s: the loop period (s); must divide the planner step ``net.dt``.
+        cfg: the configuration (robot, clik, safety, planner, loop sections); ``cfg.planner.kind`` picks the planner.
+        net: the planner's weights (:func:`jamesd.compose.load_weights`): a Cartesian :class:`Network` for
+            ``cartesian``, a :class:`~jamesd.planner.joint.JointNetwork` for ``joint``, None for ``ik``.
+        period_s: the loop period (s); must divide the neural planners' step ``net.dt``.
         hold_s: how long the plant may keep executing one command (s): the safety layer bounds each command over
             this horizon so that no joint crosses its limit before the next one (the board driver's position
             look-ahead, at least the period).
@@ -130,10 +148,11 @@ class Controller:
             timing, the output's ``phase_us`` stays 0.
 
     Raises:
-        ValueError: inconsistent limits, gains or period (the components' own checks).
+        ValueError: inconsistent limits, gains or period, or weights that do not fit the planner kind (the
+            components' own checks; :class:`~jamesd.planner.joint.JointWeightsError` is one).
     """
 
-    def __init__(self, cfg: Config, net: Network, period_s: float, hold_s: float, *,
+    def __init__(self, cfg: Config, net: PlannerWeights, period_s: float, hold_s: float, *,
                  kinematics: ArmKinematics | None = None, reach: ReachCheck | None = None,
                  stopwatch: Callable[[], int] | None = None) -> None:
         self.kin = kinematics if kinematics is not None else ArmKinematics(cfg.robot)
@@ -144,9 +163,29 @@ class Controller:
             raise ValueError(f"command hold time {hold_s} s must be finite and >= the period {period_s} s")
         self.period_s = float(period_s)
         self.hold_s = float(hold_s)
-        self.clik = CLIK(cfg.clik, self.q_min, self.q_max)
+        pc = cfg.planner
+        self.kind = pc.kind
         self.safety = SafetyLayer(cfg.safety, self.q_min, self.q_max)
-        self.planner = ReferencePlanner(net, period_s, cfg.planner.resync_distance_m)
+        self.tracker = TargetTracker(window_s=pc.target_window_s, jump_m=pc.target_jump_m,
+                                     timeout_s=pc.target_timeout_s, speed_max_m_s=pc.target_speed_max_m_s)
+        self.clik: CLIK | None = None
+        self.planner: ReferencePlanner | joint.JointPlanner | PosturePlanner
+        if self.kind == "cartesian":
+            if not isinstance(net, Network):
+                raise ValueError("planner.kind = cartesian needs Cartesian planner weights (planner.weights)")
+            self.clik = CLIK(cfg.clik, self.q_min, self.q_max)
+            self.planner = ReferencePlanner(net, period_s, pc.resync_distance_m)
+        elif self.kind == "joint":
+            if not isinstance(net, joint.JointNetwork):
+                raise ValueError("planner.kind = joint needs joint-planner weights (planner.joint_weights)")
+            self.planner = joint.JointPlanner(net, period_s, cfg.robot)
+        elif self.kind == "ik":
+            self.planner = PosturePlanner(self.kin, self.q_min, self.q_max, self.safety.qd_max,
+                                          math.radians(pc.ik_accel_deg_s2), math.radians(pc.ik_jerk_deg_s3),
+                                          period_s, margin_rad=self.safety.margin,
+                                          evaluations_per_tick=pc.ik_evaluations_per_tick, feedback=pc.ik_feedback)
+        else:
+            raise ValueError(f"unknown planner kind {self.kind!r}")
         self.reach = reach
         self.band = math.radians(cfg.loop.reference_band_deg)  # |q_ref − q| bound (rad)
         self._stopwatch = stopwatch
@@ -171,12 +210,28 @@ class Controller:
         self._mode = ControlMode.ACTIVE
         self._following = False
         self._saturated = False
-        self.clik.reset()
-        self.planner.deactivate()
+        self.tracker.reset()
+        if self.clik is not None:
+            self.clik.reset()
+        if isinstance(self.planner, ReferencePlanner):
+            self.planner.deactivate()
 
     def _hold_at(self, q: np.ndarray) -> None:
         self._q_hold[:] = q
         self._x_hold[:] = self.kin.fk(self._q_hold)
+
+    def _start_following(self, q: np.ndarray, x: np.ndarray) -> None:
+        """The first target, or resume after a hold: every planner starts from the measured arm, at rest."""
+        self.tracker.reset()
+        planner = self.planner
+        if isinstance(planner, ReferencePlanner):
+            planner.reset(x)
+            assert self.clik is not None
+            self.clik.reset()
+        elif isinstance(planner, joint.JointPlanner):
+            planner.reset()
+        else:
+            planner.reset(q)
 
     # ----------------------------------------------------------------------------------------------------------
     def update(self, inp: TickInput) -> TickOutput:
@@ -210,21 +265,35 @@ class Controller:
 
         # -- plan
         follow = inp.mode == ControlMode.ACTIVE and target is not None
-        if follow and not self._following:  # first target, or resume after a hold: start from the hand
-            self.planner.reset(x)
-            self.clik.reset()
+        if follow and not self._following:  # first target, or resume after a hold: start from the arm
+            self._start_following(q, x)
         self._following = follow
         if not follow:
             return self._hold(target, q, t)
-        x_ref, xd_ref = self.planner.step(target, x)
-        out.x_ref[:] = x_ref
-        out.xd_ref[:] = xd_ref
-        t = self._mark(1, t)
-
-        # -- CLIK, with the intervals the joint limits allow over the hold time
-        bounds = self.safety.bounds(q, self.hold_s)
-        qdot = self.clik.step(x_ref, xd_ref, x, J, q, inp.dt, self._saturated, bounds)
-        t = self._mark(2, t)
+        goal, goal_vel = self.tracker.update(target, inp.target_time, inp.dt)
+        planner = self.planner
+        if isinstance(planner, ReferencePlanner):
+            x_ref, xd_ref = planner.step(goal, x, goal_vel, new_target=self.tracker.new)
+            out.x_ref[:] = x_ref
+            out.xd_ref[:] = xd_ref
+            t = self._mark(1, t)
+            # -- CLIK, with the intervals the joint limits allow over the hold time
+            bounds = self.safety.bounds(q, self.hold_s)
+            assert self.clik is not None
+            qdot = self.clik.step(x_ref, xd_ref, x, J, q, inp.dt, self._saturated, bounds)
+            t = self._mark(2, t)
+        else:
+            if isinstance(planner, joint.JointPlanner):
+                qdot = planner.step(q, goal)
+                q_plan, qd_plan = self._q_ref, qdot  # the planned joint motion: the boards' reference
+            else:
+                qdot = planner.step(q, goal, goal_vel, inp.dt)
+                q_plan, qd_plan = planner.q_plan, planner.v_plan
+            x_ref, J_ref = self.kin.fk_jac(q_plan)
+            out.x_ref[:] = x_ref
+            np.dot(J_ref, qd_plan, out=out.xd_ref)
+            t = self._mark(1, t)
+            t = self._mark(2, t)
 
         # -- safety
         res = self.safety.apply(q, qdot, self.hold_s)

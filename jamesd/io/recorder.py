@@ -273,7 +273,7 @@ def tick_input_record(inp: TickInput) -> dict[str, Any]:
     """A :class:`TickInput` as plain data (floats exact: msgpack keeps float64 bit for bit)."""
     return {"q": _floats(inp.q), "qd": _floats(inp.qd),
             "target": None if inp.target is None else _floats(inp.target), "dt": float(inp.dt),
-            "mode": str(inp.mode)}
+            "mode": str(inp.mode), "target_time": None if inp.target_time is None else float(inp.target_time)}
 
 
 def tick_output_record(out: TickOutput) -> dict[str, Any]:

@@ -41,6 +41,7 @@ _ARRAYS = ("K", "k", "C", "b", "z_scale", "z_shift")
 _SCALARS = ("U", "dt")
 U_CEILING = math.radians(25.0)  # the arm's hard joint-speed limit (rad/s): no weights file may command more
 ARM_TOLERANCE = 1e-9  # limits / offsets in the weights vs the configuration (deg)
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "joint_reach_rh.npz"  # James's left arm
 
 
 class JointWeightsError(ValueError):
