@@ -734,6 +734,18 @@ def _reference_frames(d: BoardDriver, qdot: list[float], q: list[float], qd_max:
     gain = replan_speed_factor(period, look)
     robot = d.robot
     frames, bad = [], 0
+    moves = []  # position mode: (target, speed before the cap, the cap) per joint, ticks and ticks/s
+    for i, j in enumerate(robot.joints):
+        a, b = j.sign * j.encoder * 180.0 / math.pi, (j.offset + j.zero) * j.encoder
+        measured = int(d.feedback.ticks[i])
+        qi, vi = q[i], qdot[i]
+        if not (math.isfinite(q[i]) and math.isfinite(qdot[i])):
+            qi, vi = (measured - b) / a, 0.0
+        lo, hi = _limits(robot)[i]
+        target = min(max(a * (qi + vi * look) + b, lo), hi)
+        moves.append((target, max(abs(vi * a), abs(target - measured) / look), abs(qd_max * a)))
+    # the speed cap scales every joint's speed by the same factor (the direction kept, issue 14)
+    scale = min([1.0] + [cap / speed for _, speed, cap in moves if speed > cap])
     for i, j in enumerate(robot.joints):
         a, b = j.sign * j.encoder * 180.0 / math.pi, (j.offset + j.zero) * j.encoder
         measured = int(d.feedback.ticks[i])
@@ -742,9 +754,8 @@ def _reference_frames(d: BoardDriver, qdot: list[float], q: list[float], qd_max:
             bad += 1
             qi, vi = (measured - b) / a, 0.0
         if d.mode == "position":
-            lo, hi = _limits(robot)[i]
-            target = min(max(a * (qi + vi * look) + b, lo), hi)
-            speed = min(max(abs(vi * a), abs(target - measured) / look), abs(qd_max * a))
+            target, speed, _ = moves[i]
+            speed = speed * scale if scale < 1.0 else speed
             creep = abs(vi) / math.radians(CREEP_SPEED_DEG_S)
             speed *= gain if creep >= 1.0 else gain + (1.0 - gain) * (1.0 - creep)
             msg = d.codec.position_move(j.board, j.channel, target, d.codec.position_move_speed(speed))
@@ -851,3 +862,18 @@ def test_can_codec_benchmark_runs_and_reports_its_rows(tmp_path: Path) -> None:
         for row in ("poll", "command", "poll + command"):
             s = res[gen][row]
             assert s["n"] == 50 and 0.0 < s["median"] <= s["p99"] <= s["max"], (gen, row)
+
+
+def test_the_speed_cap_scales_every_joint_together() -> None:
+    """One joint above the cap of set_speed_limit: every joint's POSITION_MOVE speed shrinks by the same factor,
+    so that the joints keep moving in proportion (the direction kept, issue 14); below the cap nothing changes."""
+    d = _stub_driver("g1", ROBOT)
+    d.set_speed_limit(math.radians(25.0))
+    caps = list(d._speed_cap)
+    speeds = [2.0 * caps[0], 0.5 * caps[1], 0.1 * caps[2], 0.0]
+    got = d._cap_speeds(speeds)
+    assert got[0] == pytest.approx(caps[0], rel=1e-12)
+    for g, s in zip(got, speeds, strict=True):
+        assert g == pytest.approx(0.5 * s, rel=1e-12)
+    below = [0.9 * c for c in caps]
+    assert d._cap_speeds(below) == below

@@ -547,9 +547,15 @@ class BoardDriver:
                 for (board, ch), target, speed, v in zip(self._targets, targets, speeds, qdot, strict=True)]
 
     def _cap_speeds(self, speeds: list[float]) -> list[float]:
-        """The POSITION_MOVE speeds (ticks/s, per joint) within :meth:`set_speed_limit`: each joint capped on its
-        own (the one place a direction-preserving cap, issue 14, would scale them together instead)."""
-        return [min(speed, cap) for speed, cap in zip(speeds, self._speed_cap, strict=True)]
+        """The POSITION_MOVE speeds (ticks/s, per joint) within :meth:`set_speed_limit`, scaled together: when one
+        joint's speed is above its cap, every joint's is multiplied by the same factor (the smallest cap/speed), so
+        that the joints keep moving in proportion and the hand stays on the planned path (issue 14); capping each
+        joint on its own would slow only that one and bend the path."""
+        scale = 1.0
+        for speed, cap in zip(speeds, self._speed_cap, strict=True):
+            if speed > cap:
+                scale = min(scale, cap / speed)
+        return speeds if scale == 1.0 else [speed * scale for speed in speeds]
 
     def _replan_factor(self, qdot: float) -> float:
         """POSITION_MOVE speed per joint speed: ``r`` (:func:`replan_speed_factor`) from :data:`CREEP_SPEED_DEG_S`
