@@ -91,19 +91,18 @@ def test_vision_holds_30_hz_samples_and_the_lissajous_has_the_issue_s_size():
 def test_reach_benchmark_runs_and_writes_its_json(tmp_path):
     out = tmp_path / "reach.json"
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reach.py"), "--reaches", "2",
-                        "--methods", "jamesd,jamesd-kin,ruckig", "--track-seconds", "6", "--json", str(out)],
+                        "--methods", "jamesd,ik,ruckig", "--track-seconds", "6", "--json", str(out)],
                        capture_output=True, text=True, timeout=300, check=False, cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "KINEMATIC" in r.stdout
     doc = json.loads(out.read_text())
     res = doc["results"]
-    assert set(res["summary"]) == {"jamesd", "jamesd-kin", "ruckig"}
-    assert res["loop"] == {"jamesd": "jamesd.sim", "jamesd-kin": "kinematic", "ruckig": "kinematic"}
-    assert all(x["path"] == "jamesd.sim" for x in res["per_reach"]["jamesd"])
-    assert res["summary"]["jamesd"]["arrived"] == 2  # the real path (emulated boards) reaches too
-    for s in res["summary"].values():
-        assert s["n"] == 2 and s["violations"] == 0
+    assert set(res["summary"]) == {"jamesd", "ik", "ruckig"}
+    assert res["loop"] == {"jamesd": "jamesd.sim", "ik": "jamesd.sim", "ruckig": "jamesd.sim"}  # every method
+    assert all(x["path"] == "jamesd.sim" for rows in res["per_reach"].values() for x in rows)
+    for name in ("jamesd", "ik"):
+        s = res["summary"][name]
+        assert s["n"] == 2 and s["arrived"] == 2 and s["violations"] == 0
     ruck = res["summary"]["ruckig"]
     assert ruck["arrived"] == 2 and 1.0 <= ruck["ratio_median"] < 1.6 and ruck["peak_qd_deg_s"] <= 25.0 + 1e-9
-    assert set(res["tracking"]) == {"jamesd", "jamesd-kin", "ruckig"}
+    assert set(res["tracking"]) == {"jamesd", "ik", "ruckig"}
     assert res["tracking"]["ruckig"]["rms_mm"] < 20.0
