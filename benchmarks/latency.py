@@ -77,8 +77,9 @@ SETTLE_S = 1.0
 # ---------------------------------------------------------------------------------------------------------------
 # the helper processes
 def run_publisher(connect: str, prefix: str, n: int, gap_ms: tuple[float, float], seed: int,
-                  centre: list[float], wait_s: float) -> dict[str, Any]:
-    """Wait for an active daemon, put ``n`` targets at random pauses, send ``stop``; the puts' (seq, ns)."""
+                  centre: list[float], wait_s: float, jump_m: float = 0.0) -> dict[str, Any]:
+    """Wait for an active daemon, put ``n`` targets at random pauses, send ``stop``; the puts' (seq, ns).
+    ``jump_m`` > 0: every target is moved ±jump_m/2 along x off the path, alternately (each one a new target)."""
     from jamesd.client import ArmClient
 
     arm = ArmClient((connect,), prefix)
@@ -99,6 +100,7 @@ def run_publisher(connect: str, prefix: str, n: int, gap_ms: tuple[float, float]
             s = time.monotonic() - t_start
             p = c + PATH_AMPLITUDE_M * np.array([math.sin(2 * math.pi * s / 7.0), 0.0,
                                                  math.sin(2 * math.pi * s / 11.0)])
+            p[0] += 0.5 * jump_m * (1.0 if seq % 2 else -1.0)
             t = time.monotonic_ns()
             arm.send_target(p.tolist(), seq=seq)
             puts.append((seq, t))
@@ -229,7 +231,7 @@ def _collect(proc: subprocess.Popen[str], name: str, timeout_s: float) -> dict[s
 
 
 def measure_period(period_ms: float, n_targets: int, gap_ms: tuple[float, float], rt: bool, firmware: str,
-                   seed: int, arrival_probe: bool = True) -> dict[str, Any]:
+                   seed: int, arrival_probe: bool = True, jump_m: float = 0.0) -> dict[str, Any]:
     """One run at ``period_ms``: the daemon here, the publisher and the subscriber in their own processes."""
     import logging
 
@@ -249,7 +251,7 @@ def measure_period(period_ms: float, n_targets: int, gap_ms: tuple[float, float]
     sub = _helper("subscriber", "--connect", connect, "--prefix", prefix, "--timeout", f"{limit_s + 30:g}")
     pub = _helper("publisher", "--connect", connect, "--prefix", prefix, "--targets", str(n_targets),
                   "--gap-ms", f"{gap_ms[0]:g}", f"{gap_ms[1]:g}", "--seed", str(seed),
-                  "--centre", json.dumps(centre))
+                  "--centre", json.dumps(centre), "--jump-m", f"{jump_m:g}")
     try:
         for proc, name in ((sub, "subscriber"), (pub, "publisher")):  # their imports and sessions before the loop
             line = proc.stdout.readline() if proc.stdout is not None else ""
@@ -326,7 +328,7 @@ def run_child(period_ms: float, args: argparse.Namespace) -> dict[str, Any]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--periods", f"{period_ms:g}",
            "--targets", str(args.targets), "--gap-ms", f"{args.gap_ms[0]:g}", f"{args.gap_ms[1]:g}",
            "--firmware", args.firmware, "--seed", str(args.seed), *(["--no-rt"] if args.no_rt else []),
-           *(["--no-arrival-probe"] if args.no_arrival_probe else [])]
+           *(["--no-arrival-probe"] if args.no_arrival_probe else []), "--jump-m", f"{args.jump_m:g}"]
     limit = 180.0 + args.targets * args.gap_ms[1] * 1e-3 * 2
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=limit, check=False)
     if out.returncode != 0:
@@ -359,6 +361,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-arrival-probe", action="store_true",
                     help="without the second target subscriber in the daemon's process (no Zenoh/inbox split)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the publisher's pauses (default 1)")
+    ap.add_argument("--jump-m", type=float, default=0.0,
+                    help="move every target ±JUMP/2 off the path along x, alternately: each a new target, not the "
+                         "path's next sample (m; default 0: the path)")
     ap.add_argument("--json", metavar="PATH", help="result file (default benchmarks/results/latency.json)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--role", choices=("publisher", "subscriber"), help=argparse.SUPPRESS)
@@ -370,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     gap = (float(args.gap_ms[0]), float(args.gap_ms[1]))
     if args.role == "publisher":
         print(json.dumps(run_publisher(args.connect, args.prefix, args.targets, gap, args.seed,
-                                       json.loads(args.centre), wait_s=60.0)))
+                                       json.loads(args.centre), wait_s=60.0, jump_m=args.jump_m)))
         return 0
     if args.role == "subscriber":
         print(json.dumps(run_subscriber(args.connect, args.prefix, args.timeout)))
@@ -381,13 +386,14 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--gap-ms needs 0 < MIN <= MAX")
     if args.child:
         print(json.dumps(measure_period(args.periods[0], args.targets, gap, not args.no_rt, args.firmware,
-                                        args.seed, not args.no_arrival_probe)))
+                                        args.seed, not args.no_arrival_probe, args.jump_m)))
         return 0
     machine = machine_info()
     results = [run_child(p, args) for p in args.periods]
     print(f"jamesd --virtual over Zenoh (loopback): target → CAN latency and state age (µs), {args.targets} targets "
           f"per period at random pauses of {gap[0]:g}–{gap[1]:g} ms, {args.firmware.upper()} boards, "
-          f"{'without' if args.no_rt else 'with'} the RT setup")
+          f"{'without' if args.no_rt else 'with'} the RT setup"
+          + (f", each target {args.jump_m * 1e3:g} mm off the previous (a new target)" if args.jump_m else ""))
     headers = ["row"] + [f"{r['period_ms']:g} ms {k}" for r in results for k in ("median", "p99", "max")]
     rows = [[label] + [r[key][k] for r in results for k in ("median", "p99", "max")] for label, key in ROWS]
     print(format_table(headers, rows))
@@ -402,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
               f"overruns {r['overruns']}")
     print(machine_line(machine))
     path = write_json("latency", {"targets": args.targets, "gap_ms": list(gap), "firmware": args.firmware,
-                                  "periods": results}, args.json, machine)
+                                  "jump_m": args.jump_m, "periods": results}, args.json, machine)
     print(f"results: {path}")
     return 0
 
