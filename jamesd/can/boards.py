@@ -40,7 +40,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import numpy as np
@@ -95,7 +95,14 @@ seconds while its reading moves less than ``STALL_DEG`` (board deg) is stalled �
 then drives the real joint at full PWM through its range: it never sees it arrive) or a blocked joint. Over
 every scenario of tests/faults the longest healthy interval "saturated without moving 0.1°" was 39 ms."""
 _FEEDBACK_BROADCASTS = ("POSITION", "PID_VAL", "STATUS", "VELOCITY")
-_NO_JOINTS: tuple[int | None, int | None] = (None, None)  # a board that carries no joint of ours
+
+
+class _BoardSlot(NamedTuple):
+    """One of our boards as the frame handling sees it: its index in ``boards`` and the joint on each channel."""
+
+    index: int
+    joint0: int | None  # the joint on channel 0 (None: the channel carries no joint of ours)
+    joint1: int | None
 
 
 def _replan_ratio(tau: float) -> float:
@@ -276,7 +283,6 @@ class BoardDriver:
         self.tables = tables or load_tables()
         self.clock = clock
         self.boards: tuple[int, ...] = robot.boards
-        self._board_index = {b: i for i, b in enumerate(self.boards)}
         joints = robot.joints
         n = len(joints)
         # per joint (lists in robot.joints order): ticks = ticks_per_rad·q + ticks_at_zero, i.e.
@@ -284,11 +290,12 @@ class BoardDriver:
         self._ticks_per_rad = [j.sign * j.encoder * 180.0 / math.pi for j in joints]
         self._ticks_at_zero = [(j.offset + j.zero) * j.encoder for j in joints]
         self._targets = [(j.board, j.channel) for j in joints]
-        # board -> (joint on channel 0, joint on channel 1); None where the channel carries no joint of ours
+        # board address -> (its index in ``boards``, its joint on channel 0, on channel 1); None where the channel
+        # carries no joint of ours
         joints_of: dict[int, list[int | None]] = {b: [None, None] for b in self.boards}
         for i, (board, ch) in enumerate(self._targets):
-            joints_of.setdefault(board, [None, None])[ch] = i
-        self._joints_of = {b: (c[0], c[1]) for b, c in joints_of.items()}
+            joints_of[board][ch] = i
+        self._slots = {b: _BoardSlot(k, *joints_of[b]) for k, b in enumerate(self.boards)}
         self._seen = [False] * n  # a POSITION reading was accepted for the joint
         self._jump_ticks = [POSITION_JUMP_DEG * j.encoder for j in joints]
         self._stall_pwm = [STALL_PWM_FRACTION * j.pid.tlim for j in joints]
@@ -317,7 +324,7 @@ class BoardDriver:
         self._acc_wire = [self.codec.velocity_move_accel(j.encoder * can_cfg.accel_deg_s2, robot.vel_shift)
                           for j in joints]
         # what _handle does with each decoded type (after counting it and the board's last_rx)
-        self._takes: dict[type, Callable[[Any, int | None, float], None]] = {
+        self._takes: dict[type, Callable[[Any, _BoardSlot, float], None]] = {
             PositionBroadcast: self._take_positions, VelocityBroadcast: self._take_velocities,
             StatusBroadcast: self._take_status, PidBroadcast: self._take_pid, Reply: self._take_reply,
             RawBroadcast: self._take_raw}
@@ -702,21 +709,21 @@ class BoardDriver:
         if tm is Command or tm is BootloaderRequest:  # a frame *to* a board: another master on the bus
             fb.foreign_commands += 1
             return m
-        bi = self._board_index.get(m[0])  # every other decoded type starts with the sending board
-        if bi is not None:
-            fb.last_rx[bi] = now
+        slot = self._slots.get(m[0])  # every other decoded type starts with the sending board
+        if slot is None:  # (the codec decodes only our boards' frames)
+            return m
+        fb.last_rx[slot.index] = now
         take = self._takes.get(tm)
         if take is not None:
-            take(m, bi, now)
+            take(m, slot, now)
         return m
 
-    def _take_positions(self, m: PositionBroadcast, bi: int | None, now: float) -> None:
+    def _take_positions(self, m: PositionBroadcast, slot: _BoardSlot, now: float) -> None:
         """POSITION: both channels' readings; fresh position feedback only if no reading of ours is implausible."""
-        j0, j1 = self._joints_of.get(m.board, _NO_JOINTS)
-        ok0 = j0 is None or self._take_position(j0, m.ticks0)
-        ok1 = j1 is None or self._take_position(j1, m.ticks1)
-        if bi is not None and ok0 and ok1:
-            self.feedback.last_position[bi] = now
+        ok0 = slot.joint0 is None or self._take_position(slot.joint0, m.ticks0)
+        ok1 = slot.joint1 is None or self._take_position(slot.joint1, m.ticks1)
+        if ok0 and ok1:
+            self.feedback.last_position[slot.index] = now
 
     def _take_position(self, i: int, ticks: int) -> bool:
         """Take joint ``i``'s POSITION reading ``ticks``; False (counted in ``implausible``) when it jumps more than
@@ -730,49 +737,45 @@ class BoardDriver:
         fb.q[i] = (ticks - self._ticks_at_zero[i]) / self._ticks_per_rad[i]
         return True
 
-    def _take_velocities(self, m: VelocityBroadcast, bi: int | None, now: float) -> None:
+    def _take_velocities(self, m: VelocityBroadcast, slot: _BoardSlot, now: float) -> None:
         """VELOCITY: joint velocities (rad/s) from the speeds (wire units, ``velocity_broadcast_per_s`` ticks/s)."""
-        j0, j1 = self._joints_of.get(m.board, _NO_JOINTS)
         qdot = self.feedback.qdot
-        if j0 is not None:
-            qdot[j0] = m.speed0 * self._vel_per_s / self._ticks_per_rad[j0]
-        if j1 is not None:
-            qdot[j1] = m.speed1 * self._vel_per_s / self._ticks_per_rad[j1]
+        if (j := slot.joint0) is not None:
+            qdot[j] = m.speed0 * self._vel_per_s / self._ticks_per_rad[j]
+        if (j := slot.joint1) is not None:
+            qdot[j] = m.speed1 * self._vel_per_s / self._ticks_per_rad[j]
 
-    def _take_status(self, m: StatusBroadcast, bi: int | None, now: float) -> None:
+    def _take_status(self, m: StatusBroadcast, slot: _BoardSlot, now: float) -> None:
         """STATUS: the axes' fault bits (and G2 modes) of our joints, the board's CAN and board bytes; on a
         generation whose STATUS is an event, only that it came and its byte 0 (the other bytes may be stale)."""
         fb = self.feedback
+        bi = slot.index
         if self.codec.gen.status_event_only:
-            if bi is not None:
-                fb.status_reports[bi] += 1
-                fb.status_byte0[bi] = m.fault0
+            fb.status_reports[bi] += 1
+            fb.status_byte0[bi] = m.fault0
             return
-        if bi is not None:
-            fb.can_status[bi] = m.can_status
-            fb.board_status[bi] = m.board_status
-        j0, j1 = self._joints_of.get(m.board, _NO_JOINTS)
-        if j0 is not None:
-            fb.fault[j0] = m.fault0
-            fb.mode[j0] = -1 if m.mode0 is None else m.mode0
-        if j1 is not None:
-            fb.fault[j1] = m.fault1
-            fb.mode[j1] = -1 if m.mode1 is None else m.mode1
+        fb.can_status[bi] = m.can_status
+        fb.board_status[bi] = m.board_status
+        if (j := slot.joint0) is not None:
+            fb.fault[j] = m.fault0
+            fb.mode[j] = -1 if m.mode0 is None else m.mode0
+        if (j := slot.joint1) is not None:
+            fb.fault[j] = m.fault1
+            fb.mode[j] = -1 if m.mode1 is None else m.mode1
 
-    def _take_pid(self, m: PidBroadcast, bi: int | None, now: float) -> None:
+    def _take_pid(self, m: PidBroadcast, slot: _BoardSlot, now: float) -> None:
         """PID_VAL: the PID outputs (PWM counts) of our joints."""
-        j0, j1 = self._joints_of.get(m.board, _NO_JOINTS)
         pid = self.feedback.pid
-        if j0 is not None:
-            pid[j0] = m.pid0
-        if j1 is not None:
-            pid[j1] = m.pid1
+        if (j := slot.joint0) is not None:
+            pid[j] = m.pid0
+        if (j := slot.joint1) is not None:
+            pid[j] = m.pid1
 
-    def _take_reply(self, m: Reply, bi: int | None, now: float) -> None:
+    def _take_reply(self, m: Reply, slot: _BoardSlot, now: float) -> None:
         """A reply, kept for the request that waits for it (matched by board and data[0])."""
         self._replies[(m.board, m.data0)] = m
 
-    def _take_raw(self, m: RawBroadcast, bi: int | None, now: float) -> None:
+    def _take_raw(self, m: RawBroadcast, slot: _BoardSlot, now: float) -> None:
         """OVERFLOW is counted (the board lost CAN frames); PRINT text is not used."""
         if m.name == "OVERFLOW":
             self.feedback.overflows += 1

@@ -23,6 +23,7 @@ from __future__ import annotations
 import enum
 import functools
 import operator
+import struct
 from collections.abc import Callable, Collection
 from typing import Any, NamedTuple
 
@@ -72,6 +73,12 @@ def saturate(x: float, lo: int, hi: int) -> int:
     if x <= lo:
         return lo
     return _round(x)
+
+
+def _with_code_byte(request: Layout) -> struct.Struct:
+    """A polling frame's whole data field as one struct: data[0] (one byte: the code and the axis bit), then the
+    request payload's fields."""
+    return struct.Struct("<B" + request.struct.format.lstrip("<"))
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -291,8 +298,14 @@ class Codec:
         self._class_periodic = t.classes["PERIODIC_MOTORCONTROL"]
         self._class_boot = t.classes["BOOTLOADER"]
         self._discovery_code = t.bootloader["discovery"]
+        # identifiers of the PC's polling commands by destination board (the identifier's low field)
+        self._command_ids = tuple(t.identifier(self._class_poll, pc_address, board)
+                                  for board in range(self._low_mask + 1))
         self._pos_move = self.gen.command("POSITION_MOVE")
         self._vel_move = self.gen.command("VELOCITY_MOVE")
+        # the per-tick frames packed in one go: data[0] (the code byte, with the axis bit) then the request payload
+        self._pos_move_frame = _with_code_byte(self._pos_move.request)
+        self._vel_move_frame = _with_code_byte(self._vel_move.request)
         # the per-tick encoders saturate each field to its wire range (the layouts' integer bounds)
         (self._pos_lo, self._pos_hi), (self._speed_lo, self._speed_hi) = self._pos_move.request.bounds
         (self._vel_lo, self._vel_hi), (self._acc_lo, self._acc_hi) = self._vel_move.request.bounds
@@ -321,9 +334,11 @@ class Codec:
                 index = [fields.index(f) if f in fields else len(fields) for f in wanted]
             else:
                 index = [k if k < len(fields) else len(fields) for k in range(len(wanted))]
-            # the payload's values as the typed fields (index len(fields): a None appended), or None when they
-            # are exactly the payload's
-            pick = None if index == list(range(len(fields))) else operator.itemgetter(*index)
+            # the payload's values as the typed fields (index len(fields): a None appended), or None when the
+            # payload's values are the typed fields' first ones, in order, and the others have defaults (None)
+            n = len(fields)
+            direct = index[:n] == list(range(n)) and set(wanted[n:]) <= set(typed._field_defaults)  # type: ignore[attr-defined]
+            pick = None if direct else operator.itemgetter(*index)
             self._bcast[b.type] = (b.length, b.payload.struct.unpack, b.name, typed, pick)
         self._discovery = {t.generation(g).discovery_reply_length: (g, t.generation(g).discovery_reply)
                            for g in ("g0", "g1")}
@@ -360,7 +375,7 @@ class Codec:
 
     def command_id(self, board: int) -> int:
         """Identifier of a polling command to ``board``: class 0, source = PC, destination = board."""
-        return self.tables.identifier(self._class_poll, self.pc_address, board)
+        return self._command_ids[board & self._low_mask]
 
     def broadcast_id(self, board: int, name: str) -> int:
         """Identifier of ``board``'s periodic broadcast ``name``: class 1, source = board, low nibble = type.
@@ -384,17 +399,17 @@ class Codec:
 
     def position_move(self, board: int, channel: int, ticks: float, speed: int) -> can.Message:
         """POSITION_MOVE to ``ticks`` (rounded, int32-saturated) at ``speed`` (wire units, int16-saturated, >= 1)."""
-        spec = self._pos_move
         speed = max(self._min_speed, min(self._speed_hi, speed))
-        payload = spec.request.pack(saturate(ticks, self._pos_lo, self._pos_hi), speed)
-        return Frame.standard(self.command_id(board), bytes([self._data0(spec, channel)]) + payload)
+        data = self._pos_move_frame.pack(self._data0(self._pos_move, channel),
+                                         saturate(ticks, self._pos_lo, self._pos_hi), speed)
+        return Frame.standard(self.command_id(board), data)
 
     def velocity_move(self, board: int, channel: int, velocity: int, accel: int) -> can.Message:
         """VELOCITY_MOVE with ``velocity`` and ``accel`` in wire units (int16-saturated; accel at least 1)."""
-        spec = self._vel_move
-        payload = spec.request.pack(max(self._vel_lo, min(self._vel_hi, velocity)),
-                                    max(self._min_accel, min(self._acc_hi, accel)))
-        return Frame.standard(self.command_id(board), bytes([self._data0(spec, channel)]) + payload)
+        data = self._vel_move_frame.pack(self._data0(self._vel_move, channel),
+                                         max(self._vel_lo, min(self._vel_hi, velocity)),
+                                         max(self._min_accel, min(self._acc_hi, accel)))
+        return Frame.standard(self.command_id(board), data)
 
     def discovery(self, board: int) -> can.Message:
         """Bootloader discovery (class 7, data [0xFF]) to ``board`` (15 = every board on the bus).
