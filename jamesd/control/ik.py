@@ -177,13 +177,16 @@ class ReachabilityCheck:
         mid-range and the quasi-random seeds, in that order."""
         self._goal[:] = target
         self._started = True
-        current = np.clip(np.asarray(q, dtype=float), self.q_min, self.q_max)
+        current = np.minimum(np.maximum(np.asarray(q, dtype=float), self.q_min), self.q_max)
         starts = [np.where(np.isfinite(current), current, self._fixed_seeds[0])]
         if self.best_q is not None:
             starts.append(self.best_q)
         unique: list[np.ndarray] = []
+        seen: set[tuple[float, ...]] = set()
         for s in (*starts, *self._fixed_seeds):  # the same posture twice would do the same work twice
-            if not any(np.array_equal(s, u) for u in unique):
+            key = tuple(s.tolist())
+            if key not in seen:
+                seen.add(key)
                 unique.append(s)
         self._seeds = [_Seed(s) for s in unique]
         self._queue = list(self._seeds)
