@@ -5,7 +5,9 @@ limits, not the safety layer's avoidance margin) put the hand within ``tol_m`` (
 :class:`ReachabilityCheck` decides it by minimising |fk(q) − p|² over the joint box with a projected
 Levenberg–Marquardt method from a few fixed seeds — the current posture, the previous solution, mid-range and a few
 quasi-random (Halton) postures — and spreads the work over the ticks: each :meth:`ReachabilityCheck.update` does
-at most ``evaluations_per_update`` kinematics evaluations (one LM iteration each).
+at most ``evaluations_per_update`` kinematics evaluations (one LM iteration each), one fewer (but at least one)
+when it starts a new search: setting up the seeds takes the place of an evaluation, so that the tick that
+starts a search costs about as much as the search's other ticks.
 
 * True as soon as some posture inside the limits is within ``tol_m`` (the current hand counts);
 * False only once every seed has converged (or used its ``max_iterations``) with the best residual above it;
@@ -73,9 +75,10 @@ class _Seed:
 
     def __init__(self, q: np.ndarray) -> None:
         self.trial = q.copy()  # the posture to evaluate next (inside the box)
-        self.q: np.ndarray | None = None  # accepted posture
-        self.x = np.zeros(3)  # its hand position (m)
-        self.J = np.zeros((3, q.shape[0]))  # its Jacobian (m/rad)
+        # the accepted posture, its hand position (m) and Jacobian (m/rad): set together, None before the first
+        self.q: np.ndarray | None = None
+        self.x: np.ndarray | None = None
+        self.J: np.ndarray | None = None
         self.residual = math.inf  # |x − p| of the accepted posture (m)
         self.lam = _LAMBDA_START
         self.iterations = 0
@@ -153,13 +156,14 @@ class ReachabilityCheck:
             return None
         d = target - self._goal
         moved2 = float(d @ d)  # (m²)
+        budget = self.evaluations_per_update
         if not self._started or moved2 > self.restart_m**2:
             self._start(target, q)  # a new target (a jump)
+            budget = max(1, budget - 1)  # setting up the seeds takes the place of one evaluation (not the last)
         elif moved2 > 0.0:
             self._move_goal(target)  # the same target, moving slowly
             if self.best_residual_m <= self.tol_m and self._best_seed is not None:
                 self._found(self._best_seed)  # a posture already evaluated reaches the moved target
-        budget = self.evaluations_per_update
         while budget > 0 and self._queue:
             budget -= 1
             self._iterate(self._queue[0])
