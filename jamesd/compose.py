@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, TextIO
 from jamesd import __version__
 from jamesd.config import Config, beyond_rating
 from jamesd.control.controller import Controller, PlannerWeights
+from jamesd.control.ik import ReachabilityCheck
 from jamesd.control.kinematics import ArmKinematics, KinematicsError
 from jamesd.daemon import Daemon, StartupError
 from jamesd.io.recorder import Recorder, sha256_file
@@ -104,7 +105,9 @@ def build_controller(cfg: Config, net: PlannerWeights, hold_s: float, *, timed: 
     except (KinematicsError, OSError, ValueError) as exc:
         raise StartupError(f"kinematic model: {exc}") from None
     try:
-        return Controller(cfg, net, cfg.loop.period_ms * 1e-3, hold_s, kinematics=kin,
+        # the state's `reachable`: a posture inside the configured limits (not the avoidance margin) within 2 mm
+        reach = ReachabilityCheck(kin, kin.q_min, kin.q_max)
+        return Controller(cfg, net, cfg.loop.period_ms * 1e-3, hold_s, kinematics=kin, reach=reach,
                           stopwatch=time.perf_counter_ns if timed else None)
     except (network.WeightsError, ValueError) as exc:
         raise StartupError(f"controller: {exc}") from None

@@ -3,12 +3,14 @@ pure-kinematic closed loop."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
+from scipy.optimize import least_squares
 
 from jamesd.config import CLIKConfig, RobotConfig, SafetyConfig
 from jamesd.control.clik import CLIK
@@ -119,3 +121,34 @@ def closed_loop(reference: Reference, duration_s: float, *, dt: float = 0.01, q0
         tr.saturated[k], tr.integral[k], tr.k2[k] = saturated, clik.integral, clik.last_k2
         q = q + res.qdot * dt
     return tr
+
+
+def bounded_solve(kin, q_min: np.ndarray, q_max: np.ndarray, target: np.ndarray, q0: np.ndarray):
+    """Bounded least squares min |fk(q) − target|² over the joint box from q0 (scipy's trust-region reflective)."""
+    return least_squares(lambda q: kin.fk(q) - target, np.clip(q0, q_min, q_max), jac=lambda q: kin.fk_jac(q)[1],
+                         bounds=(q_min, q_max), xtol=1e-15, ftol=1e-15, gtol=1e-15)
+
+
+def just_outside(kin, q_min: np.ndarray, q_max: np.ndarray, q_start: np.ndarray, direction: np.ndarray,
+                  beyond_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Walk the hand from fk(q_start) along ``direction`` in 1 cm steps, following each point with a bounded
+    least-squares solve warm-started from the last one, until it is out of reach (> 0.1 mm away). Returns the
+    posture 3 cm before that point (where the arm would be when the target moves out) and the target
+    ``beyond_m`` past it."""
+    u = direction / np.linalg.norm(direction)
+    x0, q, postures = kin.fk(q_start), q_start.copy(), []
+    for k in range(1, 200):
+        res = bounded_solve(kin, q_min, q_max, x0 + 0.01 * k * u, q)
+        if math.sqrt(2.0 * res.cost) > 1e-4:
+            return postures[-3], x0 + (0.01 * k + beyond_m) * u
+        q = res.x
+        postures.append(q)
+    raise AssertionError("the ray never left the workspace")
+
+
+def global_nearest(kin, q_min: np.ndarray, q_max: np.ndarray, target: np.ndarray,
+                    q_extra: np.ndarray) -> tuple[np.ndarray, float]:
+    """The nearest reachable point: the best of bounded least-squares solves from q_extra and 16 fixed postures."""
+    starts = [q_extra, *np.random.default_rng(0).uniform(q_min, q_max, (16, len(q_min)))]
+    best = min((bounded_solve(kin, q_min, q_max, target, q) for q in starts), key=lambda r: r.cost)
+    return kin.fk(best.x), math.sqrt(2.0 * best.cost)

@@ -8,8 +8,19 @@ import math
 
 import numpy as np
 import pytest
-from clik_helpers import Q_MAX, Q_MIN, Q_START, QD_MAX, arm, arm7, closed_loop
-from scipy.optimize import least_squares, minimize
+from clik_helpers import (
+    Q_MAX,
+    Q_MIN,
+    Q_START,
+    QD_MAX,
+    arm,
+    arm7,
+    bounded_solve,
+    closed_loop,
+    global_nearest,
+    just_outside,
+)
+from scipy.optimize import minimize
 
 from jamesd.config import CLIKConfig, ConfigError, from_dict
 from jamesd.control.clik import (
@@ -514,37 +525,6 @@ def test_unreachable_reference_settles_at_the_nearest_reachable_point_without_os
     assert np.all(tr.integral == 0.0)  # |e| never entered the integration zone: no windup
 
 
-def _bounded_solve(kin, q_min: np.ndarray, q_max: np.ndarray, target: np.ndarray, q0: np.ndarray):
-    """Bounded least squares min |fk(q) − target|² over the joint box from q0 (scipy's trust-region reflective)."""
-    return least_squares(lambda q: kin.fk(q) - target, np.clip(q0, q_min, q_max), jac=lambda q: kin.fk_jac(q)[1],
-                         bounds=(q_min, q_max), xtol=1e-15, ftol=1e-15, gtol=1e-15)
-
-
-def _just_outside(kin, q_min: np.ndarray, q_max: np.ndarray, q_start: np.ndarray, direction: np.ndarray,
-                  beyond_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Walk the hand from fk(q_start) along ``direction`` in 1 cm steps, following each point with a bounded
-    least-squares solve warm-started from the last one, until it is out of reach (> 0.1 mm away). Returns the
-    posture 3 cm before that point (where the arm would be when the target moves out) and the target
-    ``beyond_m`` past it."""
-    u = direction / np.linalg.norm(direction)
-    x0, q, postures = kin.fk(q_start), q_start.copy(), []
-    for k in range(1, 200):
-        res = _bounded_solve(kin, q_min, q_max, x0 + 0.01 * k * u, q)
-        if math.sqrt(2.0 * res.cost) > 1e-4:
-            return postures[-3], x0 + (0.01 * k + beyond_m) * u
-        q = res.x
-        postures.append(q)
-    raise AssertionError("the ray never left the workspace")
-
-
-def _global_nearest(kin, q_min: np.ndarray, q_max: np.ndarray, target: np.ndarray,
-                    q_extra: np.ndarray) -> tuple[np.ndarray, float]:
-    """The nearest reachable point: the best of bounded least-squares solves from q_extra and 16 fixed postures."""
-    starts = [q_extra, *np.random.default_rng(0).uniform(q_min, q_max, (16, len(q_min)))]
-    best = min((_bounded_solve(kin, q_min, q_max, target, q) for q in starts), key=lambda r: r.cost)
-    return kin.fk(best.x), math.sqrt(2.0 * best.cost)
-
-
 AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
 # Rays along the six axes from each arm's start posture. Along +z the 7-joint arm's nearest reachable point lies on
 # another branch of postures, which a local method cannot cross to (4.7 cm away):
@@ -557,13 +537,13 @@ def _outside_case(arm_name: str, direction: str):
     kin, q_min, q_max, q_start = ((KIN, Q_MIN, Q_MAX, Q_START) if arm_name == "james"
                                   else (ARM7, ARM7.q_min, ARM7.q_max, ARM7_START))
     u = np.array(AXES[direction], dtype=float)
-    q0, target = _just_outside(kin, q_min, q_max, q_start, u, 0.03)
-    x_near, d_near = _global_nearest(kin, q_min, q_max, target, q0)
+    q0, target = just_outside(kin, q_min, q_max, q_start, u, 0.03)
+    x_near, d_near = global_nearest(kin, q_min, q_max, target, q0)
     for _ in range(10):  # out of this posture's reach, but another one may reach it: further out until none does
         if d_near > 0.005:
             break
         target = target + 0.01 * u
-        x_near, d_near = _global_nearest(kin, q_min, q_max, target, q0)
+        x_near, d_near = global_nearest(kin, q_min, q_max, target, q0)
     assert 0.005 < d_near < 0.05  # just outside: millimetres to a few centimetres
     tr = closed_loop(_static(target), 40.0, kin=kin, q0=q0, q_min=q_min, q_max=q_max)
     dist = np.linalg.norm(tr.x - target, axis=1)
@@ -573,7 +553,7 @@ def _outside_case(arm_name: str, direction: str):
 
 
 @pytest.mark.parametrize(("arm_name", "direction"), JUST_OUTSIDE)
-def test_a_target_just_outside_the_limits_ends_at_the_nearest_reachable_point(arm_name, direction):
+def test_a_targetjust_outside_the_limits_ends_at_the_nearest_reachable_point(arm_name, direction):
     """The arm near the edge of its reach (the hand walked out along a ray from the start posture), the target
     3 cm beyond it (or farther, until no posture reaches it): the hand approaches without ever moving away and ends
     within 2 mm of the nearest reachable point (a bounded multi-start solve)."""
@@ -587,7 +567,7 @@ def test_a_target_whose_nearest_point_is_on_another_branch_settles_at_a_local_mi
     branch it settles, without oscillating, near a local minimum: a bounded solve from its final posture gains less
     than 0.5 mm, and the global nearest point is centimetres away."""
     kin, q_min, q_max, target, tr, x_near = _outside_case(arm_name, direction)
-    local = _bounded_solve(kin, q_min, q_max, target, tr.q[-1])
+    local = bounded_solve(kin, q_min, q_max, target, tr.q[-1])
     assert np.linalg.norm(tr.x[-1] - target) - math.sqrt(2.0 * local.cost) < 5e-4
     assert np.linalg.norm(tr.x[-1] - x_near) > 0.01
 
