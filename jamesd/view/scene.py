@@ -63,7 +63,7 @@ def rpy_quaternion(roll: float, pitch: float, yaw: float) -> Quat:
             cr * cp * cy + sr * sp * sy)
 
 
-def _floats(text: str | None, n: int, default: float = 0.0) -> tuple[float, ...]:
+def _numbers(text: str | None, n: int, default: float = 0.0) -> tuple[float, ...]:
     if not text:
         return (default,) * n
     v = tuple(float(e) for e in text.split())
@@ -100,17 +100,17 @@ def read_urdf(path: Path) -> tuple[str, list[Visual]]:
         name = link.get("name", "")
         for vis in link.findall("visual"):
             org = vis.find("origin")
-            xyz = _floats(None if org is None else org.get("xyz"), 3)
-            rpy = _floats(None if org is None else org.get("rpy"), 3)
+            xyz = _numbers(None if org is None else org.get("xyz"), 3)
+            rpy = _numbers(None if org is None else org.get("rpy"), 3)
             color_el = vis.find("material/color")
-            color = _floats(color_el.get("rgba"), 4) if color_el is not None else None
+            color = _numbers(color_el.get("rgba"), 4) if color_el is not None else None
             geom = vis.find("geometry")
             shape = next(iter(geom), None) if geom is not None else None
             if shape is None:
                 continue
             mesh = None
             if shape.tag == "box":
-                size = _floats(shape.get("size"), 3)
+                size = _numbers(shape.get("size"), 3)
             elif shape.tag == "cylinder":
                 r, length = float(shape.get("radius", 0)), float(shape.get("length", 0))
                 size = (2 * r, 2 * r, length)
@@ -118,7 +118,7 @@ def read_urdf(path: Path) -> tuple[str, list[Visual]]:
                 r = float(shape.get("radius", 0))
                 size = (2 * r, 2 * r, 2 * r)
             elif shape.tag == "mesh":
-                size = _floats(shape.get("scale"), 3, 1.0)
+                size = _numbers(shape.get("scale"), 3, 1.0)
                 mesh = _resolve_mesh(shape.get("filename", ""), path.parent)
             else:
                 continue
@@ -140,7 +140,7 @@ def _sticks(root: ET.Element, drawn: set[str]) -> list[Visual]:
         if not link or link in drawn:
             continue
         org = joint.find("origin")
-        v = np.array(_floats(None if org is None else org.get("xyz"), 3))
+        v = np.array(_numbers(None if org is None else org.get("xyz"), 3))
         length = float(np.linalg.norm(v))
         if length < 1e-3:
             continue
