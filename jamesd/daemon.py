@@ -37,7 +37,7 @@ from typing import Any, Protocol, TextIO
 
 import numpy as np
 
-from jamesd.config import Config
+from jamesd.config import Config, beyond_rating
 from jamesd.control.controller import Controller, ControlMode, Result, TickInput, TickOutput
 from jamesd.io.link import Link
 from jamesd.loop import LoopStats, RateClock, setup_realtime
@@ -155,6 +155,7 @@ class Daemon:
         self.realtime: dict[str, Any] = {"sched_fifo": False, "mlockall": False, "gc_frozen": False,
                                          "warnings": ["disabled (--no-rt / loop.realtime = false)"]}
         self.enc = StateEncoder(controller.n)
+        self.enc.msg["beyond_rating"] = beyond_rating(cfg) is not None  # said in every state (docs/safety.md)
         self.last_input: TickInput | None = None
         self.last_output: TickOutput | None = None
         self._stop_reason: str | None = None
@@ -433,6 +434,7 @@ class Daemon:
         if target.rejected != m["rejected"]:  # a new histogram only when something was rejected since
             m["rejected"], m["rejected_by"] = target.rejections()
         m["targets"] = target.accepted
+        m["commands_rejected"] = self.link.command.rejected
         m["faults"] = self.faults
         rec = self.recording
         if rec is not None:

@@ -87,8 +87,9 @@ class StateEncoder:
             "q": [0.0] * n, "qd": [0.0] * n, "qd_cmd": [0.0] * n, "q_cmd": None,
             "x": None, "x_ref": None, "xd_ref": None, "target": None, "err": None, "reachable": None,
             "late_us": 0.0, "phase_us": [0.0] * 4, "control_us": [0.0] * 5, "overruns": 0, "skipped": 0,
-            "rejected": 0, "rejected_by": {}, "targets": 0, "target_seq": None, "saturated": False, "faults": [],
-            "recording": None, "recording_dropped": None,
+            "rejected": 0, "rejected_by": {}, "targets": 0, "commands_rejected": 0, "target_seq": None,
+            "saturated": False, "faults": [],
+            "recording": None, "recording_dropped": None, "beyond_rating": False,
         }
         self._packer = msgpack.Packer(use_bin_type=True, autoreset=True, strict_types=True, default=_plain)
 

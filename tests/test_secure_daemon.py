@@ -113,6 +113,7 @@ def test_only_vision_moves_the_arm(tmp_path: Path, variant: str) -> None:
                 st = monitor.latest_state(1.0)
                 assert st is not None and st["target"] is None and st["targets"] == 0 and not st["held"]
                 assert st["rejected"] == 0  # dropped by Zenoh: never arrived, so not even rejected
+                assert st["commands_rejected"] == 0
 
             r = run("jamesd_client.ctl", "status", "--zenoh-config", str(d / "monitor.json5"))
             assert r.returncode == 0 and "mode:    active" in r.stdout, r.stderr
@@ -139,6 +140,7 @@ def test_only_vision_moves_the_arm(tmp_path: Path, variant: str) -> None:
             assert daemon.poll() is None, "a denied stop stopped the daemon"
             assert st is not None and st["mode"] == "active" and not st["held"]
             assert st["target_seq"] == seq and st["target"] == pytest.approx(target) and st["err"] < 0.01
+            assert st["commands_rejected"] == 0  # denied by Zenoh's access control: they never arrived
 
             # vision's hold and resume are obeyed, and its stop ends the daemon
             vision = ["--zenoh-config", str(d / "vision.json5")]

@@ -186,9 +186,13 @@ STATE_FIELDS: dict[str, str] = {
                    "not_msgpack, not_map, unknown_key, missing_key, bad_type, bad_length, non_finite, out_of_range); "
                    "{} when none",
     "targets": "int: valid target payloads received since start (the loop follows the newest of each tick)",
+    "commands_rejected": "int: operator command payloads rejected since start (not a valid hold, resume or stop; "
+                         "a put that Zenoh's access control denies never arrives and is not counted)",
     "target_seq": "int or nil: 'seq' of the newest accepted target",
     "saturated": "bool: the safety layer scaled or clamped the command this tick",
     "faults": "[str]: active faults (empty when healthy)",
+    "beyond_rating": "bool: the configuration lets joints move faster than the arm's rating ([safety] "
+                     "allow_beyond_rating = true with a speed above it; experiments only)",
     "recording": "bool or nil: the --record recording is being written; false once it stopped early (full disk, "
                  "removed drive: the arm is not affected); nil without --record",
     "recording_dropped": "int or nil: ticks and CAN frames not recorded since start (the disk too slow, or the "
@@ -204,7 +208,8 @@ so a client keeps working with a daemon that has more, or fewer, of the optional
 _STATE_JOINT_LISTS = ("q", "qd", "qd_cmd", "q_cmd")  # length n = len(q)
 _STATE_LISTS = {"x": 3, "x_ref": 3, "xd_ref": 3, "target": 3, "phase_us": 4, "control_us": 5}
 _STATE_NULLABLE = frozenset(("x", "x_ref", "xd_ref", "target", "q_cmd", "err", "reachable", "target_seq"))
-_STATE_INTS = ("tick", "overruns", "skipped", "rejected", "targets")
+_STATE_INTS = ("tick", "overruns", "skipped", "rejected", "targets", "commands_rejected")
+_STATE_BOOLS = ("held", "saturated", "beyond_rating")
 _STATE_NULLABLE_INTS = ("target_seq", "recording_dropped")
 _STATE_NULLABLE_BOOLS = ("reachable", "recording")
 
@@ -240,6 +245,9 @@ def decode_state(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
         v = obj.get(k)
         if v is not None and (not isinstance(v, int) or isinstance(v, bool)):
             raise MessageError(R_BAD_TYPE, f"state {k!r} must be an integer or nil")
+    for k in _STATE_BOOLS:
+        if k in obj and not isinstance(obj[k], bool):
+            raise MessageError(R_BAD_TYPE, f"state {k!r} must be true or false")
     for k in _STATE_NULLABLE_BOOLS:
         if obj.get(k) is not None and not isinstance(obj[k], bool):
             raise MessageError(R_BAD_TYPE, f"state {k!r} must be true, false or nil")
