@@ -102,9 +102,10 @@ def test_only_vision_moves_the_arm(tmp_path: Path, variant: str) -> None:
             # neither the monitor's file nor no file at all gets a target in
             start = list(st["x"])
             away = [start[0] + 0.04, start[1], start[2] + 0.02]
-            for args in (["--zenoh-config", str(d / "monitor.json5")], ["--connect", endpoint(port)]):
+            for args, why in ((["--zenoh-config", str(d / "monitor.json5")], "it may not send targets"),
+                              (["--connect", endpoint(port)], "no jamesd subscriber")):
                 r = run("jamesd_client.target_cli", *args, "--wait", "2", *map(str, away))
-                assert r.returncode == 1 and "no jamesd subscriber" in r.stderr, (args, r.stdout, r.stderr)
+                assert r.returncode == 1 and why in r.stderr, (args, r.stdout, r.stderr)
             with ArmClient((endpoint(port),)) as nobody:  # a peer without credentials: opens, never connects
                 for arm in (monitor, nobody):
                     arm.send_target(away)

@@ -95,8 +95,14 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     with arm:
         if not arm.wait_connected(args.wait):
-            print(f"jamesd-target: no jamesd subscriber on {args.prefix}/target via {where} within {args.wait:g} s "
-                  "(is it running? --connect ENDPOINT for another host or a router)", file=sys.stderr)
+            if arm.latest_state(0.5) is not None:  # it runs, but this session may not see its target subscriber
+                print(f"jamesd-target: jamesd's state arrives via {where}, but its target subscriber is not visible "
+                      "to this session: it may not send targets (with the secure profile only 'vision' may, "
+                      "docs/security.md)", file=sys.stderr)
+            else:
+                print(f"jamesd-target: no jamesd subscriber on {args.prefix}/target via {where} within "
+                      f"{args.wait:g} s (is it running? --connect ENDPOINT for another host or a router)",
+                      file=sys.stderr)
             return EXIT_FAILED
         if not args.repeat:
             seq = arm.send_target(p)
