@@ -40,10 +40,11 @@ benchmarks/results/tick_before_after.json)::
         && /tmp/before/.venv/bin/pip install --no-deps -e /tmp/before
     python benchmarks/tick.py --before /tmp/before --periods 10 5 --rounds 2
 
-The rows compared are those both versions print (total, bus recv, bus send, total without bus I/O) and, where
-the phases were cut differently, their nearest sums (≈): before, ``decode`` + ``checks`` (the feedback watchdogs)
-is today's ``read``; ``kinematics`` + ``planner`` + ``CLIK+safety`` is ``control``; ``encode`` (which also held the
-joint reference and the state fill) + ``publish`` is ``write`` + ``publish``.
+The rows compared are today's (total, bus recv, bus send, total without bus I/O, each loop phase and the
+controller's phases) where the other version prints them too and, for a version whose phases were cut differently
+(before 6cea93c), their nearest sums (marked ≈): ``decode`` + ``checks`` (the feedback watchdogs) for today's
+``read``; ``kinematics`` + ``planner`` + ``CLIK+safety`` for ``control``; ``encode`` (which also held the joint
+reference and the state fill) + ``publish`` for ``write`` + ``publish``.
 
 Budget: whole tick median ≤ 400 µs and p99.9 ≤ 1 ms at 10 ms on the 2-core VM (the verdict is printed).
 """
@@ -52,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -165,15 +167,20 @@ def split(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool) ->
     return rows
 
 
-#: (label, rows of the version before 6cea93c's restructuring, rows today) summed by median (≈ where they differ).
+#: (label, rows of a version before 6cea93c's restructuring, rows today) summed by median. A version with today's
+#: phases is compared phase by phase (its own rows of the same names); one cut differently (before 6cea93c) by the
+#: nearest sums of its rows, marked ≈ with the rows summed.
 COMPARED: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("total (whole tick)", ("total",), ("total",)),
     ("total without bus I/O *", ("total without bus I/O",), ("total without bus I/O",)),
     ("of which bus recv *", ("of which bus recv",), ("of which bus recv",)),
     ("of which bus send *", ("of which bus send",), ("of which bus send",)),
-    ("≈ read (decode + checks)", ("decode", "checks"), ("read",)),
-    ("≈ control (kinematics + planner + CLIK+safety)", ("kinematics", "planner", "CLIK+safety"), ("control",)),
-    ("≈ write + publish (encode + publish)", ("encode", "publish"), ("write", "publish")),
+    ("read", ("decode", "checks"), ("read",)),
+    ("control", ("kinematics", "planner", "CLIK+safety"), ("control",)),
+    *((f"  {p}", (), (p,)) for p in CONTROL_PHASES),
+    ("write + publish", ("encode", "publish"), ("write", "publish")),
+    ("  write", (), ("write",)),
+    ("  publish", (), ("publish",)),
 )
 
 
@@ -213,12 +220,18 @@ def before_after(before: Path, args: argparse.Namespace) -> int:
             b, a = docs["before"]["results"]["phases_us"], docs["after"]["results"]["phases_us"]
             rows = []
             for label, old, new in COMPARED:
+                if all(n in b for n in new):  # today's phases: like with like
+                    rows_before = new
+                elif old and all(n in b for n in old):
+                    rows_before, label = old, f"≈ {label} ({' + '.join(old)})"
+                else:  # a row the other version does not have
+                    continue
                 row: dict[str, Any] = {"row": label}
-                rows_before = old if all(n in b for n in old) else new  # today's phases: like with like
                 for key in ("median", "p99.9"):
                     row[f"before_{key}"] = _sum(b, rows_before, key)
                     row[f"after_{key}"] = _sum(a, new, key)
-                    row[f"ratio_{key}"] = row[f"after_{key}"] / row[f"before_{key}"]
+                    row[f"ratio_{key}"] = (row[f"after_{key}"] / row[f"before_{key}"] if row[f"before_{key}"] > 0
+                                           else math.nan)
                 rows.append(row)
             rounds.append({"round": k + 1, "period_ms": p, "order": [n for n, _ in (sides if k % 2 == 0
                                                                                    else sides[::-1])],
