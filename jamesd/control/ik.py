@@ -151,16 +151,16 @@ class ReachabilityCheck:
 
         Returns None without a (finite) target, else the current verdict (see the module docstring).
         """
-        if target is None or not np.isfinite(target).all():
+        p = None if target is None else np.asarray(target, dtype=float).tolist()  # 3 floats: no array arithmetic
+        if p is None or not all(map(math.isfinite, p)):
             self.reset()
             return None
-        d = target - self._goal
-        moved2 = float(d @ d)  # (m²)
+        moved = math.dist(p, self._goal.tolist())  # how far the target moved since the previous update (m)
         budget = self.evaluations_per_update
-        if not self._started or moved2 > self.restart_m**2:
+        if not self._started or moved > self.restart_m:
             self._start(target, q)  # a new target (a jump)
             budget = max(1, budget - 1)  # setting up the seeds takes the place of one evaluation (not the last)
-        elif moved2 > 0.0:
+        elif moved > 0.0:
             self._move_goal(target)  # the same target, moving slowly
             if self.best_residual_m <= self.tol_m and self._best_seed is not None:
                 self._found(self._best_seed)  # a posture already evaluated reaches the moved target
