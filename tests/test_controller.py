@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -143,7 +144,8 @@ def test_a_target_just_outside_the_limits_ends_at_the_nearest_reachable_point(ne
 def test_a_new_target_is_planned_on_at_the_tick_it_arrives(net) -> None:
     """A jump to a new target between planner steps: μ0 is evaluated on it at that tick (issue 13's latency),
     the next sample of the same target waits for the next planner step."""
-    ctl = _controller(net)
+    cfg = dataclasses.replace(CFG, planner=dataclasses.replace(CFG.planner, kind="cartesian"))
+    ctl = build_controller(cfg, load_weights(cfg), HOLD_S, timed=False)
     q0 = np.radians(CFG.robot.start_q_deg)
     ctl.reset(q0)
     a = ctl.kin.fk(q0)
