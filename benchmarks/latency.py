@@ -33,8 +33,9 @@ inside that tick's read phase. Rows (µs, median / p99 / max):
   tick (on the robot the boards run on their own; what remains is what the robot's PC would add);
 * **target → first frame μ0 computed from it** — the same up to the first tick in which the
   planner evaluated μ0 on the new target. The planner holds its acceleration for one planner step (the
-  weights' ``dt``, 20 ms, trained that way: zero-order hold), so a target that arrives between planner steps
-  changes the command only at the next one;
+  weights' ``dt``, 20 ms, trained that way: zero-order hold), so the path's next sample that arrives between
+  planner steps changes the command only at the next one; a new target (``--jump-m``: each target that far off
+  the previous) is planned on at the tick that takes it (``ReferencePlanner.step(..., new_target=True)``);
 * **state age since its time stamp** — arrival at the subscriber minus the state's own time, ``t0 + t`` (``t``
   is the loop time the daemon takes when it fills the state, after the write phase; ``t0`` is the loop clock's
   start, ``RateClock.t0_ns``, known in the daemon's process, so the state message needs no new field): the
