@@ -51,6 +51,7 @@ Expectation (issue 13): target → CAN at most one period + 1 ms (p99). Prints a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -71,16 +72,26 @@ from rig import bench_config
 SLACK_US = 1000.0
 """The expectation: target → first command frame p99 ≤ one period + this (µs)."""
 PATH_AMPLITUDE_M = 0.04
+HELPER_RT_PRIORITY = 1
+"""``--helpers-fifo``: the publisher's and the subscriber's SCHED_FIFO priority (the daemon's Zenoh threads' too)."""
 SETTLE_S = 1.0
 """The publisher's pause after the daemon became active, before the first target (start-up transients)."""
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # the helper processes
+def helper_fifo(on: bool) -> bool:
+    """``--helpers-fifo``: this helper process on SCHED_FIFO 1 before Zenoh starts its threads (they inherit it)."""
+    from jamesd.loop import set_thread_fifo
+
+    return on and set_thread_fifo(threading.get_native_id(), HELPER_RT_PRIORITY)
+
+
 def run_publisher(connect: str, prefix: str, n: int, gap_ms: tuple[float, float], seed: int,
-                  centre: list[float], wait_s: float, jump_m: float = 0.0) -> dict[str, Any]:
+                  centre: list[float], wait_s: float, jump_m: float = 0.0, fifo: bool = False) -> dict[str, Any]:
     """Wait for an active daemon, put ``n`` targets at random pauses, send ``stop``; the puts' (seq, ns).
     ``jump_m`` > 0: every target is moved ±jump_m/2 along x off the path, alternately (each one a new target)."""
+    fifo = helper_fifo(fifo)
     from jamesd.client import ArmClient
 
     arm = ArmClient((connect,), prefix)
@@ -112,11 +123,12 @@ def run_publisher(connect: str, prefix: str, n: int, gap_ms: tuple[float, float]
         arm.stop()  # the daemon ends the run (also after an error here: it must not wait for its duration)
         time.sleep(0.1)
         arm.close()
-    return {"puts": puts, "error": error}
+    return {"puts": puts, "error": error, "fifo": fifo}
 
 
-def run_subscriber(connect: str, prefix: str, timeout_s: float) -> dict[str, Any]:
+def run_subscriber(connect: str, prefix: str, timeout_s: float, fifo: bool = False) -> dict[str, Any]:
     """Log every state's arrival (ns) with its t, tick and late_us until the daemon's final state (or timeout)."""
+    fifo = helper_fifo(fifo)
     import zenoh
 
     from jamesd.client import client_config
@@ -144,7 +156,7 @@ def run_subscriber(connect: str, prefix: str, timeout_s: float) -> dict[str, Any
     done.wait(timeout_s)
     sub.undeclare()
     session.close()
-    return {"states": recs, "bad": bad[0], "saw_final": done.is_set()}
+    return {"states": recs, "bad": bad[0], "saw_final": done.is_set(), "fifo": fifo}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -195,15 +207,23 @@ class SendProbe:
 
 class ArrivalProbe:
     """A second subscriber on the target key in the daemon's own Zenoh session: when each target reached the
-    daemon's process (ns, by seq). A Python callback in Zenoh's thread (≈20 µs per target, 13–22 a second)."""
+    daemon's process (ns, by seq). A Python callback on a Zenoh thread of its own (≈20 µs per target, 13–22 a
+    second), put on SCHED_FIFO like the daemon's own callback threads once the daemon's loop is (``LINK_RT_PRIORITY``),
+    so that the probe's own wake-up does not add to the hop it measures."""
 
-    def __init__(self, session: Any, key: str) -> None:
+    def __init__(self, daemon: Any, key: str) -> None:
+        from jamesd.daemon import LINK_RT_PRIORITY
+        from jamesd.loop import set_thread_fifo
         from jamesd.messages import MessageError, decode_target
 
         self.arrivals: dict[int, int] = {}
+        elevated: set[int] = set()
 
         def on_target(sample: Any) -> None:
             t = time.monotonic_ns()
+            if daemon.realtime["sched_fifo"] and not elevated:
+                elevated.add(threading.get_native_id())
+                set_thread_fifo(threading.get_native_id(), LINK_RT_PRIORITY)
             try:
                 seq = decode_target(sample.payload.to_bytes()).seq
             except MessageError:
@@ -211,7 +231,8 @@ class ArrivalProbe:
             if seq is not None:
                 self.arrivals.setdefault(int(seq), t)
 
-        self._sub = session.declare_subscriber(key, on_target)  # undeclared when the daemon closes its session
+        # undeclared when the daemon closes its session
+        self._sub = daemon.link.session.declare_subscriber(key, on_target)
 
 
 def _helper(role: str, *args: str) -> subprocess.Popen[str]:
@@ -232,7 +253,8 @@ def _collect(proc: subprocess.Popen[str], name: str, timeout_s: float) -> dict[s
 
 
 def measure_period(period_ms: float, n_targets: int, gap_ms: tuple[float, float], rt: bool, firmware: str,
-                   seed: int, arrival_probe: bool = True, jump_m: float = 0.0) -> dict[str, Any]:
+                   seed: int, arrival_probe: bool = True, jump_m: float = 0.0, helpers_fifo: bool = False,
+                   zenoh_runtime_other: bool = False) -> dict[str, Any]:
     """One run at ``period_ms``: the daemon here, the publisher and the subscriber in their own processes."""
     import logging
 
@@ -248,11 +270,14 @@ def measure_period(period_ms: float, n_targets: int, gap_ms: tuple[float, float]
                       virtual_channel=f"jamesd-latency-{os.getpid()}")
     daemon = build_daemon(cfg, opts)
     probe = SendProbe(daemon)
-    arrival = ArrivalProbe(daemon.link.session, f"{prefix}/target") if arrival_probe else None
-    sub = _helper("subscriber", "--connect", connect, "--prefix", prefix, "--timeout", f"{limit_s + 30:g}")
+    if zenoh_runtime_other:  # the comparison: only the callback threads on SCHED_FIFO, as before 2026-12-22
+        daemon.link._threads.elevate_runtime = lambda: None
+    arrival = ArrivalProbe(daemon, f"{prefix}/target") if arrival_probe else None
+    fifo = ["--helpers-fifo"] if helpers_fifo else []
+    sub = _helper("subscriber", "--connect", connect, "--prefix", prefix, "--timeout", f"{limit_s + 30:g}", *fifo)
     pub = _helper("publisher", "--connect", connect, "--prefix", prefix, "--targets", str(n_targets),
                   "--gap-ms", f"{gap_ms[0]:g}", f"{gap_ms[1]:g}", "--seed", str(seed),
-                  "--centre", json.dumps(centre), "--jump-m", f"{jump_m:g}")
+                  "--centre", json.dumps(centre), "--jump-m", f"{jump_m:g}", *fifo)
     try:
         for proc, name in ((sub, "subscriber"), (pub, "publisher")):  # their imports and sessions before the loop
             line = proc.stdout.readline() if proc.stdout is not None else ""
@@ -271,7 +296,26 @@ def measure_period(period_ms: float, n_targets: int, gap_ms: tuple[float, float]
         raise RuntimeError(f"publisher: {pubres['error']}")
     if status != 0:
         raise RuntimeError(f"the daemon exited with status {status}: {daemon.faults}")
-    return analyse(period_ms, probe.rows, pubres["puts"], arrival.arrivals if arrival else {}, subres, daemon, rt)
+    if helpers_fifo and not (pubres["fifo"] and subres["fifo"]):
+        raise RuntimeError("--helpers-fifo: SCHED_FIFO not permitted for the publisher or the subscriber")
+    res = analyse(period_ms, probe.rows, pubres["puts"], arrival.arrivals if arrival else {}, subres, daemon, rt)
+    res["zenoh_threads"] = zenoh_threads()
+    return res
+
+
+def zenoh_threads() -> dict[str, str]:
+    """Zenoh's runtime threads in this process and their scheduling (they outlive the daemon's session)."""
+    from jamesd.io.zenoh import ZENOH_RUNTIME_THREAD
+    from jamesd.loop import process_threads
+
+    names = {os.SCHED_FIFO: "FIFO", os.SCHED_OTHER: "OTHER"}
+    out = {}
+    for tid, name in sorted(process_threads().items(), key=lambda kv: kv[1]):
+        if ZENOH_RUNTIME_THREAD.fullmatch(name):
+            with contextlib.suppress(OSError):
+                pol = os.sched_getscheduler(tid)
+                out[name] = f"{names.get(pol, pol)} {os.sched_getparam(tid).sched_priority}"
+    return out
 
 
 def analyse(period_ms: float, rows: list[tuple[int, int, int, int, int, int]], puts: list[list[int]],
@@ -318,7 +362,7 @@ def analyse(period_ms: float, rows: list[tuple[int, int, int, int, int, int]], p
         "states_received": len(age), "bad_states": sub["bad"], "planner_step_ms": daemon.controller.planner.dt * 1e3,
         **{k: stats_us(v) for k, v in parts.items()},
         "state_age_us": stats_us(age), "state_age_since_wake_us": stats_us(age_wake),
-        "rt_requested": rt,
+        "rt_requested": rt, "helpers_fifo": bool(sub.get("fifo")),
         "samples_us": {k: [round(v, 1) for v in vals] for k, vals in parts.items()},  # per timed target, in order
     }
 
@@ -329,6 +373,8 @@ def run_child(period_ms: float, args: argparse.Namespace) -> dict[str, Any]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--periods", f"{period_ms:g}",
            "--targets", str(args.targets), "--gap-ms", f"{args.gap_ms[0]:g}", f"{args.gap_ms[1]:g}",
            "--firmware", args.firmware, "--seed", str(args.seed), *(["--no-rt"] if args.no_rt else []),
+           *(["--helpers-fifo"] if args.helpers_fifo else []),
+           *(["--zenoh-runtime-other"] if args.zenoh_runtime_other else []),
            *(["--no-arrival-probe"] if args.no_arrival_probe else []), "--jump-m", f"{args.jump_m:g}"]
     limit = 180.0 + args.targets * args.gap_ms[1] * 1e-3 * 2
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=limit, check=False)
@@ -361,6 +407,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-rt", action="store_true", help="without the daemon's real-time setup")
     ap.add_argument("--no-arrival-probe", action="store_true",
                     help="without the second target subscriber in the daemon's process (no Zenoh/inbox split)")
+    ap.add_argument("--helpers-fifo", action="store_true",
+                    help="the publisher and the subscriber on SCHED_FIFO 1 (as a vision process on an unloaded or "
+                         "real-time host; needs CAP_SYS_NICE)")
+    ap.add_argument("--zenoh-runtime-other", action="store_true",
+                    help="for comparison: leave the daemon's Zenoh runtime threads on SCHED_OTHER (only its callback "
+                         "threads on SCHED_FIFO, as jamesd did before 2026-12-22)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the publisher's pauses (default 1)")
     ap.add_argument("--jump-m", type=float, default=0.0,
                     help="move every target ±JUMP/2 off the path along x, alternately: each a new target, not the "
@@ -376,10 +428,11 @@ def main(argv: list[str] | None = None) -> int:
     gap = (float(args.gap_ms[0]), float(args.gap_ms[1]))
     if args.role == "publisher":
         print(json.dumps(run_publisher(args.connect, args.prefix, args.targets, gap, args.seed,
-                                       json.loads(args.centre), wait_s=60.0, jump_m=args.jump_m)))
+                                       json.loads(args.centre), wait_s=60.0, jump_m=args.jump_m,
+                                       fifo=args.helpers_fifo)))
         return 0
     if args.role == "subscriber":
-        print(json.dumps(run_subscriber(args.connect, args.prefix, args.timeout)))
+        print(json.dumps(run_subscriber(args.connect, args.prefix, args.timeout, fifo=args.helpers_fifo)))
         return 0
     if args.targets < 1:
         ap.error("--targets must be >= 1")
@@ -387,13 +440,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--gap-ms needs 0 < MIN <= MAX")
     if args.child:
         print(json.dumps(measure_period(args.periods[0], args.targets, gap, not args.no_rt, args.firmware,
-                                        args.seed, not args.no_arrival_probe, args.jump_m)))
+                                        args.seed, not args.no_arrival_probe, args.jump_m, args.helpers_fifo,
+                                        args.zenoh_runtime_other)))
         return 0
     machine = machine_info()
     results = [run_child(p, args) for p in args.periods]
     print(f"jamesd --virtual over Zenoh (loopback): target → CAN latency and state age (µs), {args.targets} targets "
           f"per period at random pauses of {gap[0]:g}–{gap[1]:g} ms, {args.firmware.upper()} boards, "
-          f"{'without' if args.no_rt else 'with'} the RT setup"
+          f"{'without' if args.no_rt else 'with'} the RT setup, publisher and subscriber on "
+          f"{'SCHED_FIFO 1' if args.helpers_fifo else 'SCHED_OTHER'}"
           + (f", each target {args.jump_m * 1e3:g} mm off the previous (a new target)" if args.jump_m else ""))
     headers = ["row"] + [f"{r['period_ms']:g} ms {k}" for r in results for k in ("median", "p99", "max")]
     rows = [[label] + [r[key][k] for r in results for k in ("median", "p99", "max")] for label, key in ROWS]
@@ -408,8 +463,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['targets_timed']}, superseded {r['superseded']}; states {r['states_received']}; "
               f"overruns {r['overruns']}")
     print(machine_line(machine))
+    print("Zenoh's threads in the daemon's process: " + ", ".join(f"{k} {v}" for k, v in
+                                                                 results[0]["zenoh_threads"].items()))
     path = write_json("latency", {"targets": args.targets, "gap_ms": list(gap), "firmware": args.firmware,
-                                  "jump_m": args.jump_m, "periods": results}, args.json, machine)
+                                  "jump_m": args.jump_m, "helpers_fifo": args.helpers_fifo,
+                                  "zenoh_runtime_other": args.zenoh_runtime_other,
+                                  "periods": results}, args.json, machine)
     print(f"results: {path}")
     return 0
 

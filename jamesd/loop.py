@@ -164,6 +164,33 @@ def setup_realtime(priority: int, *, lock_memory: bool = True, fifo: bool = True
     return rep
 
 
+def process_threads() -> dict[int, str]:
+    """This process's threads, native id → name (``/proc/self/task/*/comm``); empty where /proc is absent."""
+    out: dict[int, str] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                out[int(tid)] = f.read().strip()
+        except (OSError, ValueError):  # the thread ended meanwhile
+            continue
+    return out
+
+
+def set_thread_fifo(tid: int, priority: int) -> bool:
+    """Put one thread of this process (native id) on SCHED_FIFO ``priority``; False when not permitted or gone.
+
+    Threads it creates afterwards inherit the policy (pthread's default, PTHREAD_INHERIT_SCHED)."""
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        return False
+    return True
+
+
 class Throttle:
     """Allow one event per ``interval_s`` and count the ones suppressed in between (for throttled warnings)."""
 

@@ -9,6 +9,9 @@ callback holds for those few µs: with the loop on SCHED_FIFO, :meth:`ZenohIO.se
 that runs a callback on SCHED_FIFO too (the lowest priority), so that no ordinary process can preempt a callback
 while the loop waits for the GIL (measured under a 10 kHz garbage flood on the loaded 2-core VM: 93 and 8 loop
 overruns, lateness p99.9 22.7 and 10.0 ms without it; 0 and 0, 1.5 ms with it; benchmarks/target_flood.py).
+It puts Zenoh's runtime threads (:data:`ZENOH_RUNTIME_THREAD`: they read and write the sockets and wake the callback
+thread; a target passes 3–4 of them) on that priority as well: on SCHED_OTHER each wake-up waits behind whatever
+else runs on a loaded host, and those waits were the put → callback hop's tail (benchmarks/latency.py, BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -16,13 +19,14 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
+import re
 import threading
 
 import zenoh
 
 from jamesd.config import ZenohConfig
 from jamesd.io.link import CommandInbox, TargetInbox
+from jamesd.loop import process_threads, set_thread_fifo
 from jamesd.messages import MAX_PAYLOAD_BYTES, R_TOO_LARGE, MessageError
 
 log = logging.getLogger(__name__)
@@ -76,8 +80,14 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
                               f"config_file={zc.config_file or None}): {exc}") from None
 
 
+ZENOH_RUNTIME_THREAD = re.compile(r"(?:app|acc|net|rx|tx)-\d+")
+"""The names Zenoh gives its runtime threads (zenoh-runtime's pools: application, acceptor, net, rx, tx), one
+process-wide set shared by every session; a thread Zenoh starts later inherits the policy of the one starting it."""
+
+
 class _CallbackThreads:
-    """Puts each thread that runs a subscriber callback on SCHED_FIFO ``priority`` (at its first callback)."""
+    """Puts each thread that runs a subscriber callback on SCHED_FIFO ``priority`` (at its first callback), and
+    Zenoh's runtime threads (:data:`ZENOH_RUNTIME_THREAD`) when the priority is set and at each new callback thread."""
 
     def __init__(self) -> None:
         self.priority: int | None = None  # None: leave the threads as Zenoh made them
@@ -92,10 +102,19 @@ class _CallbackThreads:
         if ident in self.elevated:
             return
         self.elevated.add(ident)
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
-        except (OSError, AttributeError):  # not permitted: the callbacks keep working, only less shielded
+        if not set_thread_fifo(ident, self.priority):  # not permitted: the callbacks keep working, less shielded
             self.refused += 1
+        self.elevate_runtime()
+
+    def elevate_runtime(self) -> None:
+        """Zenoh's runtime threads not yet done, on SCHED_FIFO ``priority`` (refusals counted)."""
+        if self.priority is None:
+            return
+        for tid, name in process_threads().items():
+            if tid not in self.elevated and ZENOH_RUNTIME_THREAD.fullmatch(name):
+                self.elevated.add(tid)
+                if not set_thread_fifo(tid, self.priority):
+                    self.refused += 1
 
 
 def _too_large(n: int) -> MessageError:
@@ -196,9 +215,11 @@ class ZenohIO:
         self.state = StatePublisher(self.session, f"{p}/state")
 
     def set_realtime(self, priority: int) -> None:
-        """Run the subscriber callbacks' threads on SCHED_FIFO ``priority`` from their next callback (the daemon
-        calls it once its loop is on SCHED_FIFO; see the module docstring). Not permitted: counted, no error."""
+        """Run Zenoh's runtime threads on SCHED_FIFO ``priority`` now and the subscriber callbacks' threads from
+        their next callback (the daemon calls it once its loop is on SCHED_FIFO; see the module docstring). Not
+        permitted: counted, no error."""
         self._threads.priority = priority
+        self._threads.elevate_runtime()
 
     @property
     def endpoints(self) -> tuple[str, ...]:
