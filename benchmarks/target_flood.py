@@ -79,7 +79,8 @@ def run_row(garbage_hz: float, seconds: float, rt: bool) -> dict:
     ep = endpoint(free_port())
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "rec"
-        cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-status", "--zenoh-listen", ep,
+        cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-status", "--max-stall-periods", "1000",
+               "--zenoh-listen", ep,
                "--duration", f"{seconds + 8:g}", "--record", str(rec), *([] if rt else ["--no-rt"])]
         daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         seqs: set[int] = set()

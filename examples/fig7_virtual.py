@@ -1,7 +1,7 @@
 """The paper's Fig. 7 task on the emulated arm: a still target that jumps unpredictably, recorded and plotted.
 
     python examples/fig7_virtual.py                               # recording in runs/fig7, plots in runs/fig7/plots
-    python examples/fig7_virtual.py --figures docs/figures        # the README's pictures
+    python examples/fig7_virtual.py --figures docs/figures --overwrite   # regenerate the README's pictures
 
 What it does, with the commands a user would type:
 
@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from vision_publisher import reachable_targets
 
 from jamesd import analysis
+from jamesd.plot import FIGURES
 from jamesd_client import ArmClient
 
 
@@ -58,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; see the module docstring."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--record", default="runs/fig7", metavar="DIR", help="recording directory (default runs/fig7)")
-    ap.add_argument("--figures", metavar="DIR", help="where the PNGs go (default DIR/plots)")
+    ap.add_argument("--figures", metavar="DIR", help="where the PNGs go (default DIR/plots); a directory that "
+                    "already holds them (the README's docs/figures) needs --overwrite")
+    ap.add_argument("--overwrite", action="store_true", help="with --figures: replace the PNGs already there")
     ap.add_argument("--jumps", type=int, default=5, help="number of targets (default 5)")
     ap.add_argument("--min-hold", type=float, default=3.0, help="shortest still interval, s (default 3)")
     ap.add_argument("--max-hold", type=float, default=6.0, help="longest still interval, s (default 6)")
@@ -66,11 +69,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--period-ms", type=float, help="control period, ms (default: the configuration's)")
     ap.add_argument("--firmware", choices=("g1", "g2"), default="g1", help="emulated boards (default g1)")
     ap.add_argument("--no-rt", action="store_true", help="run the daemon without its real-time setup")
+    ap.add_argument("--max-stall-periods", type=float, metavar="N",
+                    help="the daemon's loop stall bound (default: the configuration's, 3 periods; docs/operation.md)")
     args = ap.parse_args(argv)
     if args.jumps < 1 or not 0 < args.min_hold <= args.max_hold:
         ap.error("need --jumps >= 1 and 0 < --min-hold <= --max-hold")
     rec_dir = Path(args.record)
     figures = Path(args.figures) if args.figures else rec_dir / "plots"
+    existing = [figures / name for name in FIGURES if (figures / name).exists()] if args.figures else []
+    if existing and not args.overwrite:
+        ap.error(f"--figures {figures} already holds {', '.join(p.name for p in existing)}: add --overwrite to "
+                 "replace them (docs/figures holds the README's pictures), or choose another directory")
     targets = reachable_targets(args.jumps, args.seed)
     holds = np.random.default_rng(args.seed + 1).uniform(args.min_hold, args.max_hold, size=args.jumps)
 
@@ -81,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         cmd += ["--period-ms", str(args.period_ms)]
     if args.no_rt:
         cmd.append("--no-rt")
+    if args.max_stall_periods is not None:
+        cmd += ["--max-stall-periods", f"{args.max_stall_periods:g}"]
     print("$", " ".join(["jamesd", *cmd[3:]]), flush=True)
     daemon = subprocess.Popen(cmd)
     try:

@@ -22,16 +22,27 @@ from jamesd.config import Config, ConfigError, LoopConfig, ZenohConfig, load, va
 from jamesd.io.recorder import config_to_toml
 
 EXIT_USAGE = 2
+PACKAGED_PERIODS = "5, 10 or 20"
+"""The loop periods (ms) the packaged planner weights (dt = 20 ms) work with (a test checks them)."""
+
+
+TOOLS: tuple[str, ...] = ("plot", "replay", "export", "decode")
+"""``jamesd TOOL ...``: the tools for a recording, dispatched by :func:`main` before the daemon's options."""
+USAGE = ("jamesd [--can IFACE | --can-interface NAME --can-channel CH | --virtual] [options]\n"
+         "       jamesd plot DIR | replay DIR | export DIR OUT.mcap | decode LOG   (a recording's tools; "
+         "jamesd TOOL --help)")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``jamesd``."""
     ap = argparse.ArgumentParser(
-        prog="jamesd", description="Real-time control daemon for the left arm of IIT's humanoid robot James.",
+        prog="jamesd", usage=USAGE,
+        description="Real-time control daemon for the left arm of IIT's humanoid robot James.",
         epilog="Exit status: 0 clean stop, 1 start-up error, 2 usage/configuration error, 3 stopped on a fault, "
                "4 stopped because the required recording (--record-required) stopped. "
                "`jamesd plot DIR [--out OUTDIR]` draws the paper's Fig. 7-9 from a --record directory; "
                "`jamesd replay DIR [--weights F] [--config F]` replays its controller ticks; "
+               "`jamesd export DIR OUT.mcap` writes it as MCAP for Foxglove; "
                "`jamesd decode LOG` prints a candump log (or a --record directory's) one readable line per frame.")
     hw = ap.add_mutually_exclusive_group()
     hw.add_argument("--can", metavar="IFACE", help="SocketCAN interface (e.g. can0) at 1 Mbit/s")
@@ -49,7 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--print-config", action="store_true",
                     help="print the resolved configuration as TOML and exit")
     ap.add_argument("--period-ms", type=float, metavar="MS",
-                    help=f"control period, 5..20 ms (default {LoopConfig().period_ms:g})")
+                    help="control period (ms): within 5..20 ms and dividing the planner weights' step dt into "
+                         f"whole ticks: {PACKAGED_PERIODS} ms with the packaged weights (dt = 20 ms); default "
+                         f"{LoopConfig().period_ms:g}. Another period is a usage error (exit status 2) naming "
+                         "those that work")
+    ap.add_argument("--max-stall-periods", type=float, metavar="N",
+                    help="the longest time between two ticks, in loop periods, before the arm is stopped as on a "
+                         f"fault (a loop stall; default {LoopConfig().max_stall_periods:g}, at least 2; "
+                         "[loop] max_stall_periods)")
     ap.add_argument("--weights", metavar="FILE", help="planner weights (.npz; default: the packaged reach_rh.npz)")
     ap.add_argument("--allow-uncertified-weights", action="store_true",
                     help="run weights whose certificate fails the acceptance limits (weights/README.md), or has none")
@@ -85,6 +103,8 @@ def resolve_config(args: argparse.Namespace) -> Config:
     loop = cfg.loop
     if args.period_ms is not None:
         loop = dataclasses.replace(loop, period_ms=args.period_ms)
+    if args.max_stall_periods is not None:
+        loop = dataclasses.replace(loop, max_stall_periods=args.max_stall_periods)
     if args.no_rt:
         loop = dataclasses.replace(loop, realtime=False)
     if args.no_status:

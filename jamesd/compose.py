@@ -5,7 +5,8 @@
 through exactly the controller the daemon ran. This is the only module that knows ``--virtual`` means the emulator
 on the other end of a virtual bus; the daemon sees a :class:`~jamesd.plant.Plant`.
 
-Every failure here is a :class:`~jamesd.daemon.StartupError` naming what failed (exit status 1).
+Every failure here is a :class:`~jamesd.daemon.StartupError` naming what failed (exit status 1; a loop period
+that does not fit the planner weights is a usage error, :class:`PeriodError`, exit status 2).
 """
 
 from __future__ import annotations
@@ -72,26 +73,58 @@ def weights_path(cfg: Config) -> Path | None:
     return Path(p.weights) if p.weights else network.DEFAULT_WEIGHTS
 
 
+class PeriodError(StartupError):
+    """The loop period does not divide the planner weights' step dt: a usage error (exit status 2) naming the
+    periods that work."""
+
+
+def periods_for(dt_s: float) -> list[float]:
+    """The loop periods (ms) within 5..20 ms that divide the planner step ``dt_s`` (s) into whole ticks."""
+    out = []
+    for n in range(1, 1 + int(dt_s * 1e3 / 5.0 + 1e-9)):
+        ms = dt_s * 1e3 / n
+        if 5.0 - 1e-9 <= ms <= 20.0 + 1e-9 and abs(ms - round(ms, 3)) < 1e-9:  # periods a user can type exactly
+            out.append(round(ms, 3))
+    return out
+
+
+def _period_error(cfg: Config, dt_s: float, path: Path) -> PeriodError:
+    """The usage error for a loop period that does not divide the planner step ``dt_s`` (s) of ``path``."""
+    ok = ", ".join(f"{ms:g}" for ms in periods_for(dt_s)) or "none within 5..20 ms"
+    return PeriodError(f"loop period {cfg.loop.period_ms:g} ms does not divide the planner step dt = "
+                       f"{dt_s * 1e3:g} ms of the weights {path}: use --period-ms (or [loop] period_ms) "
+                       f"{ok}, or weights trained with a dt that {cfg.loop.period_ms:g} ms divides")
+
+
 def load_weights(cfg: Config) -> PlannerWeights:
     """The configured planner's weights, validated against the loop period (and for ``joint`` the arm); None for
-    ``ik``; StartupError naming the problem."""
+    ``ik``; StartupError naming the problem (:class:`PeriodError` when only the period does not fit the weights'
+    planner step)."""
     path = weights_path(cfg)
     if path is None:
         return None
+    period_s = cfg.loop.period_ms * 1e-3
     if cfg.planner.kind == "joint":
         try:
-            net = joint.load(path)
-            joint.check_arm(net, cfg.robot)
-            joint.ticks_per_step(net.dt, cfg.loop.period_ms * 1e-3)
-            return net
+            jnet = joint.load(path)
+            joint.check_arm(jnet, cfg.robot)
         except (joint.JointWeightsError, OSError) as exc:
             raise StartupError(f"joint planner weights: {exc}") from None
+        try:
+            joint.ticks_per_step(jnet.dt, period_s)
+        except joint.JointWeightsError:
+            raise _period_error(cfg, jnet.dt, path) from None
+        return jnet
     try:
-        net = network.load(path, cfg.loop.period_ms * 1e-3)
+        net = network.load(path)
         network.require_certified(net, cfg.planner.allow_uncertified, str(path))
-        return net
     except network.WeightsError as exc:
         raise StartupError(f"planner weights: {exc}") from None
+    try:
+        network.ticks_per_step(net.dt, period_s)
+    except network.WeightsError:
+        raise _period_error(cfg, net.dt, path) from None
+    return net
 
 
 def build_controller(cfg: Config, net: PlannerWeights, hold_s: float, *, timed: bool = True) -> Controller:
@@ -191,12 +224,16 @@ def run(cfg: Config, opts: RunOptions) -> int:
     log = logging.getLogger("jamesd")
     try:
         d = build_daemon(cfg, opts)
+    except PeriodError as exc:
+        log.error("configuration error: %s", exc)
+        return 2
     except StartupError as exc:
         log.error("start-up failed: %s", exc)
         return 1
     status = d.run()
     summary = d.loop_summary()
     if summary["ticks"]:
-        log.info("loop: %d ticks, %d overruns, %d periods skipped, max lateness %.0f us", summary["ticks"],
-                 summary["overruns"], summary["skipped"], summary["max_late_us"])
+        log.info("loop: %d ticks, %d overruns, %d periods skipped, max lateness %.0f us, longest time between "
+                 "ticks %.1f ms", summary["ticks"], summary["overruns"], summary["skipped"], summary["max_late_us"],
+                 summary["max_gap_us"] * 1e-3)
     return status

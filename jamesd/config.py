@@ -283,13 +283,17 @@ class LoopConfig:
     """The fixed-rate loop.
 
     Attributes:
-        period_ms: control period (ms), 5..20.
+        period_ms: control period (ms), 5..20, dividing the planner weights' step dt (5, 10 or 20 with the
+            packaged weights).
         realtime: try SCHED_FIFO, mlockall and gc.freeze after start-up (a warning when not permitted).
         rt_priority: SCHED_FIFO priority (1..99).
         status_interval_s: interval of the one-line status on the console (s); 0 disables it.
         reference_band_deg: the joint reference sent to the boards (the integral of the safe command, base of
             POSITION_MOVE) stays within this distance of the measured angle (deg); see docs/operation.md.
         fault_linger_s: after a fault, the stopped daemon keeps publishing its state this long before exiting (s).
+        max_stall_periods: the longest time between two ticks, in loop periods (a loop stall: the process was not
+            scheduled, a long pause); beyond it the arm is stopped as on a fault (the feedback watchdog cannot see
+            a stall: feedback is fresh again as soon as the loop runs). At least 2 (one skipped period).
     """
 
     period_ms: float = 10.0
@@ -298,6 +302,7 @@ class LoopConfig:
     status_interval_s: float = 1.0
     reference_band_deg: float = 0.2
     fault_linger_s: float = 0.5
+    max_stall_periods: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -403,6 +408,39 @@ def beyond_rating(cfg: Config) -> str | None:
     return (f"joint speeds up to {speed:g} deg/s, beyond the arm's rating (deg/s: {names}; <limit velocity> in "
             f"{rating.source}): [safety] allow_beyond_rating = true")
 
+
+CHANNEL_EXAMPLES: dict[str, str] = {
+    "udp_multicast": "239.74.163.2 (python-can's IPv4 group) or ff15:7079:7468:6f6e:6465:6d6f:6d63:6173",
+    "pcan": "PCAN_USBBUS1", "kvaser": "0", "ixxat": "0", "vector": "0", "gs_usb": "0", "nican": "CAN0",
+    "slcan": "/dev/ttyACM0", "serial": "/dev/ttyUSB0", "robotell": "/dev/ttyUSB0", "seeedstudio": "/dev/ttyUSB0",
+}
+"""python-can interfaces whose channel is not a SocketCAN name, with an example channel of each (for the error)."""
+
+
+def channel_problem(interface: str, channel: str) -> str | None:
+    """What is wrong with this python-can interface/channel pair, in the user's words (None: nothing we know of).
+
+    The default channel ``can0`` is SocketCAN's; with another interface it means ``--can-channel`` was forgotten
+    (python-can would fail later with an unrelated error, e.g. a DNS lookup of ``can0`` for udp_multicast).
+    """
+    example = CHANNEL_EXAMPLES.get(interface)
+    if example is None:
+        return None
+    what = f"--can-interface {interface} needs its channel: --can-channel CH (or [can] channel), e.g. {example}"
+    if channel in ("", "can0"):
+        return f"{what}; {channel or 'an empty channel'!r} is not one (can0 is a SocketCAN interface name)"
+    if interface == "udp_multicast":
+        import ipaddress
+
+        try:
+            multicast = ipaddress.ip_address(channel).is_multicast
+        except ValueError:
+            multicast = False
+        if not multicast:
+            return f"{what}; {channel!r} is not an IP multicast group address"
+    return None
+
+
 def validate(cfg: Config) -> Config:
     """Check ranges and cross-field consistency; raise ConfigError naming the key. Returns ``cfg``."""
     r = cfg.robot
@@ -494,7 +532,12 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"loop.reference_band_deg: must be within 0..10 deg, not {lp.reference_band_deg}")
     if not 0.0 <= lp.fault_linger_s <= 10.0:
         raise ConfigError(f"loop.fault_linger_s: must be within 0..10 s, not {lp.fault_linger_s}")
+    if not 2.0 <= lp.max_stall_periods <= 1000.0:
+        raise ConfigError(f"loop.max_stall_periods: must be within 2..1000 loop periods, not {lp.max_stall_periods}")
     cn = cfg.can
+    problem = channel_problem(cn.interface, cn.channel)
+    if problem is not None:
+        raise ConfigError(problem)
     if cn.command_mode not in ("auto", "position", "velocity"):
         raise ConfigError(f"can.command_mode: must be auto, position or velocity, not {cn.command_mode!r}")
     if cn.lookahead_s <= 0 or cn.reply_timeout_s <= 0 or cn.vel_timeout_ms <= 0:

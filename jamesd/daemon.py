@@ -17,7 +17,8 @@ Lifecycle (ros2_control style)::
 * **active**: one tick per period — read (plant + link) → control (``Controller.update``) → write (the command
   to the plant) → publish (the state message, the observers).
 * **fault**: a feedback watchdog (lost feedback, a fault bit, a stall, bus-off, over-temperature), a non-finite
-  value found by the controller, or an internal error in the tick → the plant is stopped at once, the fault is
+  value found by the controller, a loop stall (more than ``loop.max_stall_periods`` periods between two ticks),
+  or an internal error in the tick → the plant is stopped at once, the fault is
   published and logged, and the daemon exits with status 3 after ``loop.fault_linger_s``.
 * **finalized**: after SIGTERM/SIGINT, ``{"cmd": "stop"}`` or ``--duration``: the arm is stopped within one
   period, the boards idled and disabled, exit status 0. When the recording is required (``--record-required``)
@@ -167,6 +168,9 @@ class Daemon:
         self._watchdog_every = max(1, round(wd / self.period_s)) if wd > 0 else 0
         self._ticks = 0
         self.loop_t0_unix: float | None = None  # wall-clock time (time.time()) of the loop's t = 0
+        self._max_gap_ns = round(cfg.loop.max_stall_periods * cfg.loop.period_ms * 1e6)  # loop stall bound
+        self._prev_wake_ns: int | None = None  # the previous tick's wake-up (clock ns)
+        self.max_gap_us = 0.0  # the longest time between two ticks' wake-ups while active (µs)
 
     # ----------------------------------------------------------------------------------------------------------
     # lifecycle
@@ -270,7 +274,8 @@ class Daemon:
         st = self.clock.stats
         return {"ticks": st.count, "overruns": st.overruns, "skipped": st.skipped,
                 "max_late_us": st.max_late_us, "percentiles_us": st.percentiles(), "realtime": self.realtime,
-                "observer_errors": self.observer_errors, "loop_t0_unix": self.loop_t0_unix,
+                "max_gap_us": self.max_gap_us, "observer_errors": self.observer_errors,
+                "loop_t0_unix": self.loop_t0_unix,
                 "plant": self.plant.facts()}
 
     # ----------------------------------------------------------------------------------------------------------
@@ -279,6 +284,7 @@ class Daemon:
         """Anchor the loop's deadline grid now (the loop's t = 0); remembers the wall-clock time of that instant."""
         self.clock.start()
         self.loop_t0_unix = time.time()
+        self._prev_wake_ns = self.clock.t0_ns
 
     def loop(self) -> None:
         """Run ticks until a stop is requested, the duration is over, or a fault has lingered."""
@@ -293,6 +299,7 @@ class Daemon:
         if self._stop_reason is not None and self.mode != Mode.FAULT:  # signalled during the sleep: no more moves
             log.info("stopping: %s", self._stop_reason)
             return False
+        self._check_stall()
         done: tuple[TickInput, TickOutput] | None = None
         try:
             done = self._tick(skipped)
@@ -312,6 +319,24 @@ class Daemon:
             self.notifier.watchdog()
         clock.end_tick()
         return self._keep_going()
+
+    def _check_stall(self) -> None:
+        """A loop stall (more than ``loop.max_stall_periods`` periods since the previous tick's wake-up) stops the
+        arm: the boards went that long without a command, and the feedback watchdog cannot tell (the feedback is
+        fresh again as soon as the loop runs)."""
+        clock = self.clock
+        prev, self._prev_wake_ns = self._prev_wake_ns, clock.wake_ns
+        if prev is None or self.mode != Mode.ACTIVE:  # after a fault the arm is stopped (and stopping takes time)
+            return
+        gap_ns = clock.wake_ns - prev
+        if gap_ns * 1e-3 > self.max_gap_us:
+            self.max_gap_us = gap_ns * 1e-3
+        if gap_ns > self._max_gap_ns:
+            lp = self.cfg.loop
+            self._enter_fault(f"loop stall: {gap_ns * 1e-6:.1f} ms between two ticks ({gap_ns / clock.period_ns:.1f} "
+                              f"periods of {lp.period_ms:g} ms; limit loop.max_stall_periods = "
+                              f"{lp.max_stall_periods:g}): the process was not scheduled in time (real-time "
+                              "scheduling, docs/operation.md \"Loop stalls\")")
 
     def _keep_going(self) -> bool:
         clock = self.clock

@@ -138,7 +138,8 @@ def setup_realtime(priority: int, *, lock_memory: bool = True, fifo: bool = True
 
     Call it once, after start-up (imports, configuration, bring-up) and before the loop: ``gc.freeze`` moves
     every object alive now out of the collector's reach, so a full collection (≈15 ms for this heap) never runs
-    over them inside a tick. ``mlockall`` locks every mapped library (≈400 MB with numpy/pinocchio/mujoco).
+    over them inside a tick. ``mlockall`` locks every mapped library and reserved buffer (measured ≈410 MiB
+    resident on the boards, 460 MiB with the emulator: docs/operation.md "Memory").
     A step that is not permitted logs a warning and is reported; it never fails the start-up.
     """
     rep = RealtimeReport()

@@ -73,6 +73,34 @@ def _title(rec: Recording) -> str:
     return f"{rec.directory.name}: {what}, {rec.config.loop.period_ms:g} ms loop"
 
 
+NO_TARGET = ("no target in this recording: nothing valid reached the daemon's target key while it ran (a target "
+             "payload the daemon rejects is counted in the state's rejected_by), so the arm held its start posture")
+"""What ``jamesd plot`` says about a recording without any target."""
+NO_TARGET_TITLE = "no target in this recording: the arm held its start posture"
+"""The same, in the figures' titles."""
+MIN_SPAN_M = 0.01
+"""Position axes span at least this much (m), velocity axes this much per second: a held arm's micrometre creep
+is drawn as the still line it is, not stretched over the whole axis."""
+
+
+def has_targets(rec: Recording) -> bool:
+    """The recording holds at least one tick with a target."""
+    return bool(np.any(np.all(np.isfinite(rec.target), axis=1)))
+
+
+def _time_label(rec: Recording) -> str:
+    return "time since the first target [s]" if has_targets(rec) else "time since the start (no target) [s]"
+
+
+def _min_span(ax: Any, span: float) -> None:
+    """Widen ``ax``'s y range to at least ``span`` around its middle; plain tick labels (no offset)."""
+    lo, hi = ax.get_ylim()
+    if hi - lo < span:
+        mid = (lo + hi) / 2
+        ax.set_ylim(mid - span / 2, mid + span / 2)
+    ax.ticklabel_format(axis="y", useOffset=False)
+
+
 def _t0(rec: Recording) -> float:
     """Time origin of the plots: the first tick with a target (else the first tick)."""
     valid = np.flatnonzero(np.all(np.isfinite(rec.target), axis=1))
@@ -111,7 +139,8 @@ def fig7(rec: Recording) -> Any:
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
     ax.legend(loc="upper left", fontsize=9)
-    ax.set_title("Fig. 7 — hand path reaching a target that jumps\n" + _title(rec), fontsize=11)
+    what = "hand path reaching a target that jumps" if segs else "hand path — no target in this recording"
+    ax.set_title(f"Fig. 7 — {what}\n" + _title(rec), fontsize=11)
     return fig
 
 
@@ -129,9 +158,11 @@ def fig8(rec: Recording) -> Any:
     tgt = _target_steps(rec)
     v = hand_velocity(rec)
     vs = moving_mean(v[act], _smooth_n(rec))
+    targets = has_targets(rec)
     for j, name in enumerate("xyz"):
         ap, av = axes[j, 0], axes[j, 1]
-        ap.plot(t[act], tgt[act, j], color=C_TARGET, lw=1.5, drawstyle="steps-post", label="target (desired)")
+        if targets:
+            ap.plot(t[act], tgt[act, j], color=C_TARGET, lw=1.5, drawstyle="steps-post", label="target (desired)")
         ap.plot(t[act], rec.x_ref[act, j], "--", color=C_REF, lw=1.2, label="reference x*")
         ap.plot(t[act], rec.x[act, j], color=C_MEAS, lw=1.6, label="measured")
         ap.set_ylabel(f"{name} [m]")
@@ -141,14 +172,16 @@ def fig8(rec: Recording) -> Any:
         av.plot(t[act], rec.xd_ref[act, j], "--", color=C_REF, lw=1.6, label="reference ẋ*")
         av.set_ylabel(f"d{name}/dt [m/s]")
         for a in (ap, av):
+            _min_span(a, MIN_SPAN_M)
             a.grid(True, alpha=0.3)
     axes[0, 0].set_title("positions")
     axes[0, 1].set_title("velocities")
     axes[0, 0].legend(loc="best", fontsize=8)
     axes[0, 1].legend(loc="best", fontsize=8)
     for a in axes[-1]:
-        a.set_xlabel("time since the first target [s]")
-    fig.suptitle("Fig. 8 — Cartesian positions and velocities of the hand — " + _title(rec), fontsize=12)
+        a.set_xlabel(_time_label(rec))
+    fig.suptitle("Fig. 8 — Cartesian positions and velocities of the hand — " + _title(rec)
+                 + ("" if targets else "\n" + NO_TARGET_TITLE), fontsize=12)
     return fig
 
 
@@ -190,8 +223,9 @@ def fig9(rec: Recording) -> Any:
     handles, labels = axes[0, 1].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=9)
     for a in axes[-1]:
-        a.set_xlabel("time since the first target [s]")
-    fig.suptitle("Fig. 9 — joint positions and velocities — " + _title(rec), fontsize=12)
+        a.set_xlabel(_time_label(rec))
+    fig.suptitle("Fig. 9 — joint positions and velocities — " + _title(rec)
+                 + ("" if has_targets(rec) else "\n" + NO_TARGET_TITLE), fontsize=12)
     return fig
 
 
@@ -244,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if not args.quiet:
         print(format_summary(summary(rec)))
+    if not has_targets(rec):
+        print(f"note: {NO_TARGET}")
     for p in paths:
         print(f"wrote {p}")
     return 0

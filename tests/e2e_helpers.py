@@ -240,12 +240,19 @@ def weights_args() -> list[str]:
     return ["--weights", w] if w else []
 
 
+LOADED_HOST = ("--max-stall-periods", "1000")
+"""The wall-clock daemons' options on this shared, loaded test machine, where they run without real-time scheduling
+(--no-rt): stalls of tens of ms between two ticks are normal here, and the default bound (3 periods) would stop the
+arm. The stall check itself is tested on simulated time (tests/test_loop_stall.py)."""
+
+
 def start_daemon(*args: str, record: Path | None = None, env: dict[str, str] | None = None,
                  wait_active: float = 120.0) -> DaemonProc:
     """Start `jamesd --virtual --no-rt` on a free loopback port; returns once its state stream says active (a
     loaded host may take tens of seconds to import and bring up)."""
     ep = endpoint(free_port())
-    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--zenoh-listen", ep, *weights_args(), *args]
+    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", *LOADED_HOST, "--zenoh-listen", ep,
+           *weights_args(), *args]
     if record is not None:
         cmd += ["--record", str(record)]
     full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}

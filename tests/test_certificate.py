@@ -182,7 +182,8 @@ def _weak_file(tmp_path: Path) -> Path:
 def _jamesd(*args: str) -> subprocess.CompletedProcess[str]:
     from tests.zenoh_helpers import endpoint, free_port
 
-    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--no-status", "--duration", "1",
+    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--max-stall-periods", "1000", "--no-status",
+           "--duration", "1",
            "--zenoh-listen", endpoint(free_port()), *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 

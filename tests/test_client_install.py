@@ -27,7 +27,7 @@ def test_the_client_installs_alone_and_passes_its_tests(tmp_path: Path) -> None:
         pytest.skip(f"no package index reachable for eclipse-zenoh/msgpack: {r.stderr[-300:]}")
     assert r.returncode == 0, r.stderr
     listed = subprocess.run([str(py), "-m", "pip", "list", "--format=freeze"], capture_output=True, text=True,
-                            check=True, timeout=120).stdout.lower()
+                            check=True, timeout=120, cwd=tmp_path).stdout.lower()  # not the checkout's egg-info
     installed = {line.split("==")[0] for line in listed.splitlines()}
     assert {"jamesd-client", "eclipse-zenoh", "msgpack"} <= installed
     assert not installed & {"numpy", "jamesd", "pin", "mujoco", "python-can", "scipy"}, installed

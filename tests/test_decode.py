@@ -131,6 +131,7 @@ def recording(request, tmp_path_factory) -> tuple[str, Path]:
 
     d = tmp_path_factory.mktemp(f"rec_{request.param}")
     r = subprocess.run([sys.executable, "-m", "jamesd.cli", "--virtual", "--firmware", request.param, "--no-rt",
+                        "--max-stall-periods", "1000",
                         "--no-status", "--duration", "1.5", "--record", str(d), "--zenoh-listen",
                         endpoint(free_port())], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

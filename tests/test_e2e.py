@@ -21,6 +21,7 @@ import pytest
 from jamesd.io.recorder import read_states
 from tests.e2e_helpers import (
     JOINTS,
+    LOADED_HOST,
     POSITION_MOVE,
     VELOCITY_MOVE,
     TargetStreamer,
@@ -39,8 +40,8 @@ from tests.zenoh_helpers import endpoint, free_port
 
 def _run(*args: str, timeout: float = 120.0, env: dict[str, str] | None = None,
          rt: bool = False) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", *([] if rt else ["--no-rt"]), "--zenoh-listen",
-           endpoint(free_port()), *weights_args(), *args]
+    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", *([] if rt else ["--no-rt"]), *LOADED_HOST,
+           "--zenoh-listen", endpoint(free_port()), *weights_args(), *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
 
@@ -125,8 +126,8 @@ def test_systemd_notify_ready_watchdog_status_stopping(tmp_path: Path) -> None:
     srv.bind(path)
     srv.settimeout(120.0)  # the first message (READY) comes after the imports and the bring-up
     r_env = {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"}  # WATCHDOG=1 every 0.2 s (20 ticks)
-    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--zenoh-listen", endpoint(free_port()),
-           *weights_args(), "--duration", "3"]
+    cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", *LOADED_HOST, "--zenoh-listen",
+           endpoint(free_port()), *weights_args(), "--duration", "3"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env={**os.environ, **r_env})
     msgs: list[str] = []
@@ -174,7 +175,7 @@ def test_zenoh_config_file_and_connect_like_a_router_deployment(tmp_path: Path) 
     zcfg.write_text('{ mode: "peer", listen: { endpoints: [] }, connect: { endpoints: ["' + ep + '"] },\n'
                     '  scouting: { multicast: { enabled: false } } }\n')
     with ArmClient((), listen=(ep,)) as arm:
-        cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--zenoh-config", str(zcfg),
+        cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", *LOADED_HOST, "--zenoh-config", str(zcfg),
                *weights_args(), "--duration", "30"]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:

@@ -167,7 +167,8 @@ def _inside_namespace(daemon_args: list[str]) -> dict[str, Any]:
         raise RuntimeError("jamesd-emulator did not start:\n" + (emu.stderr.read() if emu.stderr else ""))
     ep = endpoint(free_port())
     daemon = subprocess.Popen([sys.executable, "-m", "jamesd.cli", "--can-interface", "udp_multicast",
-                               "--can-channel", GROUP, "--no-rt", "--no-status", "--zenoh-listen", ep, *daemon_args],
+                               "--can-channel", GROUP, "--no-rt", "--max-stall-periods", "1000", "--no-status",
+                               "--zenoh-listen", ep, *daemon_args],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     client = ArmClient((ep,))
     try:

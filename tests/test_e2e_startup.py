@@ -65,7 +65,8 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[subproc
     procs = {}
     for name, (make, flag, _rc, _words) in CASES.items():
         rec = d / f"rec-{len(procs)}"
-        cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--zenoh-listen", endpoint(free_port()),
+        cmd = [sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--max-stall-periods", "1000",
+               "--zenoh-listen", endpoint(free_port()),
                flag, str(make(d)), "--duration", "5", "--record", str(rec)]
         procs[name] = (subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                         env={**os.environ, "PYTHONUNBUFFERED": "1"}), rec)

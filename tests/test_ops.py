@@ -94,6 +94,7 @@ def test_vision_robot_and_monitor_through_a_router_on_loopback(tmp_path: Path) -
         assert router.stdout is not None
         assert f"listening on tcp/127.0.0.1:{port}" in router.stdout.readline()
         daemon = subprocess.Popen([sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--no-status",
+                                   "--max-stall-periods", "1000",
                                    "--zenoh-config", str(cfg["robot"]), "--duration", "60"],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         with ArmClient(connect=(), config_file=str(cfg["vision"])) as vision:

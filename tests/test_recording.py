@@ -20,6 +20,7 @@ from jamesd.cli import build_parser, resolve_config
 from jamesd.config import Config
 from jamesd.io.recorder import CAN_LOG, CONFIG_FILE, RUN_FILE, STATE_FILE, sha256_file
 from jamesd.plot import FIGURES
+from tests.e2e_helpers import LOADED_HOST
 from tests.recording_helpers import write_synthetic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +32,8 @@ POSITION_MOVE = 27  # G1 command code (facts §3)
 def fig7_run(tmp_path_factory):
     rec = tmp_path_factory.mktemp("fig7") / "rec"
     r = subprocess.run([sys.executable, str(ROOT / "examples" / "fig7_virtual.py"), "--record", str(rec),
-                        "--jumps", str(JUMPS), "--min-hold", "2.5", "--max-hold", "3", "--no-rt"],
+                        "--jumps", str(JUMPS), "--min-hold", "2.5", "--max-hold", "3", "--no-rt",
+                        *LOADED_HOST],
                        capture_output=True, text=True, timeout=240, check=False)
     assert r.returncode in (0, 2), r.stdout + r.stderr  # 2: a target was approached but not within 1 cm
     return rec, r

@@ -257,7 +257,8 @@ def test_jamesd_virtual_record_on_a_full_disk_keeps_controlling_the_arm(tmp_path
 
     ep = endpoint(free_port())
     mnt, kept = tmp_path / "mnt", tmp_path / "kept"
-    cmd = f"{sys.executable} -m jamesd.cli --virtual --no-rt --duration 8 --zenoh-listen {ep} --record {mnt}/rec"
+    cmd = (f"{sys.executable} -m jamesd.cli --virtual --no-rt --max-stall-periods 1000 --duration 8 --zenoh-listen "
+           f"{ep} --record {mnt}/rec")
     result: dict[str, subprocess.CompletedProcess[str]] = {}
     runner = threading.Thread(target=lambda: result.setdefault("r", _in_small_tmpfs(mnt, kept, cmd)))
     runner.start()

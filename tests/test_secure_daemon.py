@@ -85,6 +85,7 @@ def test_only_vision_moves_the_arm(tmp_path: Path, variant: str) -> None:
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
             assert router.stdout is not None and "listening on" in router.stdout.readline()
         daemon = subprocess.Popen([sys.executable, "-m", "jamesd.cli", "--virtual", "--no-rt", "--no-status",
+                                   "--max-stall-periods", "1000",
                                    "--zenoh-config", str(d / "daemon.json5"), "--duration", "120"],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
         with client_when_up(d / "monitor.json5", daemon) as monitor:

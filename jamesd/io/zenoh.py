@@ -70,14 +70,28 @@ def _endpoint_list(cfg: zenoh.Config, key: str) -> list[str]:
     return list(cur) if isinstance(cur, list) else []
 
 
+_RUST_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?")  # " at /root/.cargo/.../unicast.rs:338." in Zenoh's errors
+_IN_USE = re.compile(r"bound to ([a-z0-9]+/\S+?):?\s*\[")  # "listener bound to tcp/127.0.0.1:7447: [..."
+
+
 def open_session(zc: ZenohConfig) -> zenoh.Session:
-    """Open a Zenoh session; raise :class:`ZenohSetupError` naming the endpoints if it fails."""
+    """Open a Zenoh session; raise :class:`ZenohSetupError` naming the endpoints if it fails (an endpoint already
+    in use: which one, and the option that changes it)."""
     cfg = make_config(zc)
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
+        text = _RUST_SOURCE.sub("", str(exc)).strip()
+        if "Address already in use" in text or "os error 98" in text:
+            m = _IN_USE.search(text)
+            where = m.group(1) if m else ", ".join(zc.listen) or "an endpoint of the Zenoh configuration file"
+            raise ZenohSetupError(
+                f"the Zenoh endpoint {where} is already in use (another jamesd, or another program, listens on "
+                "it): stop that one, or listen elsewhere with --zenoh-listen ENDPOINT (e.g. tcp/127.0.0.1:7448; "
+                "[zenoh] listen in --config, or the listen endpoints of --zenoh-config FILE); clients then "
+                "connect there (--connect ENDPOINT)") from None
         raise ZenohSetupError(f"cannot open Zenoh session (listen={list(zc.listen)}, connect={list(zc.connect)}, "
-                              f"config_file={zc.config_file or None}): {exc}") from None
+                              f"config_file={zc.config_file or None}): {text}") from None
 
 
 ZENOH_RUNTIME_THREAD = re.compile(r"(?:app|acc|net|rx|tx)-\d+")
