@@ -49,11 +49,14 @@ def reach_targets(cfg: Config) -> list[np.ndarray]:
     return [np.array(kin.fk(np.radians(q0 + np.asarray(d))), dtype=float) for d in TARGET_POSTURE_OFFSETS_DEG]
 
 
-def bench_config(period_ms: float = 10.0, command_mode: str = "auto", realtime: bool = False) -> Config:
-    """James's defaults for a benchmark run: the period, the RT setup or not, no status line, Zenoh on a free port."""
+def bench_config(period_ms: float = 10.0, command_mode: str = "auto", realtime: bool = False,
+                 planner_kind: str | None = None) -> Config:
+    """James's defaults for a benchmark run: the period, the RT setup or not, no status line, Zenoh on a free port
+    (``planner_kind``: another ``[planner] kind`` than the default)."""
     cfg = Config()
     return validate(dataclasses.replace(
         cfg,
+        planner=dataclasses.replace(cfg.planner, kind=planner_kind or cfg.planner.kind),
         loop=dataclasses.replace(cfg.loop, period_ms=period_ms, realtime=realtime, status_interval_s=0.0),
         can=dataclasses.replace(cfg.can, command_mode=command_mode),
         zenoh=dataclasses.replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{free_port()}",))))

@@ -66,6 +66,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import format_table, machine_info, machine_line, stats_us, write_json
 from rig import SimulatedRun, bench_config, timer_overhead_ns, timing_wrapper
 
+from jamesd.config import PLANNER_KINDS
 from jamesd.control.controller import CONTROL_PHASES
 
 GOAL_MEDIAN_US = 400.0
@@ -76,20 +77,22 @@ ROWS = ("read", "control", *(f"  {p}" for p in CONTROL_PHASES), "write", "publis
 SPLIT_ROWS = ("of which bus recv", "of which bus send", "total without bus I/O")
 
 
-def _run(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool, instrument: bool) -> SimulatedRun:
-    return SimulatedRun(bench_config(period_ms), firmware=firmware, ticks=ticks + warmup, warmup_ticks=warmup,
-                        sniff=False, instrument=instrument, realtime=rt).run()
+def _run(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool, instrument: bool,
+         kind: str | None = None) -> SimulatedRun:
+    return SimulatedRun(bench_config(period_ms, planner_kind=kind), firmware=firmware, ticks=ticks + warmup,
+                        warmup_ticks=warmup, sniff=False, instrument=instrument, realtime=rt).run()
 
 
-def measure(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool) -> dict[str, dict[str, float]]:
+def measure(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool,
+            kind: str | None = None) -> dict[str, dict[str, float]]:
     """Run the daemon twice for ``ticks`` ticks in simulated time; per-phase statistics (µs).
 
     The phases and the total come from a run with only the loop's and the controller's own phase marks; the time
     inside the CAN bus object comes from a second, identical run with timing wrappers around its recv/send (each
     wrapper adds :func:`rig.timer_overhead_ns`, so that run's "total without bus I/O" errs on the high side).
     """
-    plain = _run(ticks, period_ms, firmware, warmup, rt, instrument=False)
-    timed = _run(ticks, period_ms, firmware, warmup, rt, instrument=True)
+    plain = _run(ticks, period_ms, firmware, warmup, rt, instrument=False, kind=kind)
+    timed = _run(ticks, period_ms, firmware, warmup, rt, instrument=True, kind=kind)
     a, b = plain.phase_samples(), timed.phase_samples()
     samples = {name: a[name] for name in ("read", "control", "write", "publish", "total")}
     samples.update({f"  {p}": a[p] for p in CONTROL_PHASES})
@@ -126,15 +129,16 @@ SPLIT_SITES: tuple[tuple[str, str, str, str, bool], ...] = (
 )
 
 
-def split(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool) -> list[dict[str, Any]]:
+def split(ticks: int, period_ms: float, firmware: str, warmup: int, rt: bool,
+          kind: str | None = None) -> list[dict[str, Any]]:
     """``--split``: a third run with timing wrappers around the calls inside each phase (:data:`SPLIT_SITES`).
 
     Each row: the phase, the call, its per-tick time (µs stats) and, per phase, "the rest" (the phase minus its
     listed calls, nested ones not counted twice). The wrappers' own cost is included (it errs high); a method
     this version does not have is left out.
     """
-    run = SimulatedRun(bench_config(period_ms), firmware=firmware, ticks=ticks + warmup, warmup_ticks=warmup,
-                       sniff=False, instrument=False, realtime=rt)
+    run = SimulatedRun(bench_config(period_ms, planner_kind=kind), firmware=firmware, ticks=ticks + warmup,
+                       warmup_ticks=warmup, sniff=False, instrument=False, realtime=rt)
     stats = run.daemon.clock.stats
     found: list[tuple[str, str, bool, list[int]]] = []
     for phase, label, path, attr, nested in SPLIT_SITES:
@@ -265,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--period-ms", type=float, default=10.0, help="loop period, ms (default 10)")
     ap.add_argument("--firmware", choices=("g1", "g2"), default="g1", help="emulated boards (default g1)")
     ap.add_argument("--no-rt", action="store_true", help="without the daemon's real-time setup")
+    ap.add_argument("--planner", choices=PLANNER_KINDS, help="[planner] kind (default: the configuration's default)")
     ap.add_argument("--json", metavar="PATH", help="result file (default benchmarks/results/tick.json)")
     ap.add_argument("--split", action="store_true",
                     help="a third run timing the calls inside each phase (where the tick's time goes)")
@@ -283,9 +288,10 @@ def main(argv: list[str] | None = None) -> int:
             ap.error("--rounds must be >= 1")
         return before_after(before, args)
     machine = machine_info()
-    res = measure(args.ticks, args.period_ms, args.firmware, args.warmup, not args.no_rt)
+    res = measure(args.ticks, args.period_ms, args.firmware, args.warmup, not args.no_rt, args.planner)
     info = res["_run"]
-    print(f"jamesd tick compute time by phase (µs), {args.ticks} ticks at {args.period_ms:g} ms, "
+    kind = args.planner or bench_config(args.period_ms).planner.kind
+    print(f"jamesd tick compute time by phase (µs), {args.ticks} ticks at {args.period_ms:g} ms, planner {kind}, "
           f"{args.firmware.upper()} boards in {info['driver_mode']} mode, emulator excluded, "
           f"{'without' if args.no_rt else 'with'} the RT setup")
     rows = [(name + (" *" if name in SPLIT_ROWS else ""), res[name.strip()]["median"], res[name.strip()]["p99"],
@@ -304,13 +310,15 @@ def main(argv: list[str] | None = None) -> int:
           f"without them {verdict(own)} ({own['median']:.0f} / {own['p99.9']:.0f} µs)")
     print(f"planner steps {info['planner_steps']}, saturated ticks {info['saturated_ticks']}, "
           f"overruns {info['overruns']}")
-    split_rows = split(args.ticks, args.period_ms, args.firmware, args.warmup, not args.no_rt) if args.split else []
+    split_rows = (split(args.ticks, args.period_ms, args.firmware, args.warmup, not args.no_rt, args.planner)
+                  if args.split else [])
     if split_rows:
         print("\nwhere the time goes (a third run, timing wrappers around each call, included; µs per tick):")
         print(format_table(("phase: call", "median", "p99", "p99.9"),
                            [(f"{r['phase']}: {r['call']}", r["median"], r["p99"], r["p99.9"]) for r in split_rows]))
     print(machine_line(machine))
     path = write_json("tick", {"ticks": args.ticks, "period_ms": args.period_ms, "firmware": args.firmware,
+                               "planner_kind": kind,
                                "realtime": not args.no_rt,
                                "phases_us": {k: v for k, v in res.items() if k != "_run"}, "run": info,
                                "split_us": split_rows}, args.json, machine)
