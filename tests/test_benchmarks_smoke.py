@@ -60,9 +60,11 @@ def test_tick_before_after_runs_both_checkouts_and_gives_ratios(tmp_path):
     tot = rows["total (whole tick)"]
     assert tot["before_median"] == rnd["before"]["results"]["phases_us"]["total"]["median"] > 0
     assert tot["ratio_median"] == pytest.approx(tot["after_median"] / tot["before_median"])
-    # this checkout against itself: the ≈ rows are today's phases on both sides
-    assert rows["≈ write + publish (encode + publish)"]["before_median"] == pytest.approx(
+    # this checkout against itself: today's phases on both sides, compared like with like (no ≈ sums)
+    assert not any(label.startswith("≈") for label in rows)
+    assert rows["write + publish"]["before_median"] == pytest.approx(
         sum(rnd["before"]["results"]["phases_us"][n]["median"] for n in ("write", "publish")))
+    assert rows["  clik"]["before_median"] == rnd["before"]["results"]["phases_us"]["clik"]["median"]
     assert "ratio" in out and "budget" in out
 
 
