@@ -200,7 +200,7 @@ class Daemon:
             fb = self.plant.enable(self.clock.now_s())
         except PlantError as exc:
             raise StartupError(str(exc)) from None
-        if not np.all(np.isfinite(fb.q)):
+        if not np.isfinite(fb.q).all():
             raise StartupError(f"non-finite joint angles after enabling the boards: {fb.q.tolist()}")
         self.controller.reset(fb.q)
         self._notify("on_reset", fb.q)

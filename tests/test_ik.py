@@ -75,7 +75,10 @@ def _outside_targets(kin, q_min, q_max, count: int, seed: int) -> list[tuple[np.
 def test_the_current_hand_is_reachable_at_once():
     kin = Counting(KIN)
     check = ReachabilityCheck(kin, Q_MIN, Q_MAX)
-    assert check.update(KIN.fk(Q_START) + np.array([0.001, 0.0, 0.0]), Q_START) is True
+    target = KIN.fk(Q_START) + np.array([0.001, 0.0, 0.0])
+    assert check.update(target, Q_START) is True  # the new target's update only sets up the seeds: True meanwhile
+    assert kin.calls == 0 and check.searching
+    assert check.update(target, Q_START) is True  # the current posture, the first seed, is within 2 mm
     assert kin.calls == 1 and not check.searching
 
 

@@ -203,7 +203,7 @@ class Controller:
     def reset(self, q: np.ndarray) -> None:
         """Start holding the posture ``q`` [n] (rad): activation, before the first :meth:`update`."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (self.n,) or not np.all(np.isfinite(q)):
+        if q.shape != (self.n,) or not np.isfinite(q).all():
             raise ValueError(f"reset needs {self.n} finite joint angles, not {q.tolist()}")
         self._q_ref[:] = q
         self._hold_at(q)
@@ -251,13 +251,13 @@ class Controller:
         self._mode = inp.mode
 
         # -- kinematics
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             return self._fault(f"non-finite joint angle {q.tolist()}")
-        if not np.all(np.isfinite(qd)):
+        if not np.isfinite(qd).all():
             return self._fault(f"non-finite joint velocity {qd.tolist()}")
         x, J = self.kin.fk_jac(q)
         out.x[:] = x
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return self._fault("non-finite hand position")
         t = self._mark(0, t)
         if inp.mode == ControlMode.FAULT:
@@ -306,8 +306,8 @@ class Controller:
         # q_ref += qdot·dt, kept within ±band of the measured angle and inside the joint limits
         q_ref = self._q_ref
         q_ref += res.qdot * inp.dt
-        np.clip(q_ref, q - self.band, q + self.band, out=q_ref)
-        np.clip(q_ref, self.q_min, self.q_max, out=q_ref)
+        np.minimum(np.maximum(q_ref, q - self.band, out=q_ref), q + self.band, out=q_ref)  # np.clip, in ufuncs
+        np.minimum(np.maximum(q_ref, self.q_min, out=q_ref), self.q_max, out=q_ref)  # the limits last: they win
         out.q_cmd[:] = q_ref
         t = self._mark(3, t)
 

@@ -5,9 +5,9 @@ limits, not the safety layer's avoidance margin) put the hand within ``tol_m`` (
 :class:`ReachabilityCheck` decides it by minimising |fk(q) − p|² over the joint box with a projected
 Levenberg–Marquardt method from a few fixed seeds — the current posture, the previous solution, mid-range and a few
 quasi-random (Halton) postures — and spreads the work over the ticks: each :meth:`ReachabilityCheck.update` does
-at most ``evaluations_per_update`` kinematics evaluations (one LM iteration each), one fewer (but at least one)
-when it starts a new search: setting up the seeds takes the place of an evaluation, so that the tick that
-starts a search costs about as much as the search's other ticks.
+at most ``evaluations_per_update`` kinematics evaluations (one LM iteration each), and none when it starts a new
+search: that update only sets up the seeds, because the tick that takes a new target is also the one whose
+planner replans on it (the tick benchmark's slowest ticks were those: a new target's μ0 plus two evaluations).
 
 * True as soon as some posture inside the limits is within ``tol_m`` (the current hand counts);
 * False only once every seed has converged (or used its ``max_iterations``) with the best residual above it;
@@ -158,8 +158,8 @@ class ReachabilityCheck:
         moved = math.dist(p, self._goal.tolist())  # how far the target moved since the previous update (m)
         budget = self.evaluations_per_update
         if not self._started or moved > self.restart_m:
-            self._start(target, q)  # a new target (a jump)
-            budget = max(1, budget - 1)  # setting up the seeds takes the place of one evaluation (not the last)
+            self._start(target, q)  # a new target (a jump): only the seeds this tick (see the module docstring)
+            budget = 0
         elif moved > 0.0:
             self._move_goal(target)  # the same target, moving slowly
             if self.best_residual_m <= self.tol_m and self._best_seed is not None:

@@ -314,7 +314,7 @@ class GoalPosture:
     def _pseudo_inverse(self) -> None:
         """The damped pseudo-inverse of the accepted Jacobian (eq. (6)-(7) of the paper), for goal_velocity."""
         U, S, Vt, info = lapack.dgesdd(self._J, compute_uv=1, full_matrices=0)
-        if info != 0 or not np.all(np.isfinite(S)):
+        if info != 0 or not np.isfinite(S).all():
             self._pinv.fill(0.0)
             return
         k = S.shape[0]
@@ -335,7 +335,7 @@ class GoalPosture:
         trial = self._trial
         lam = self._lam if self.phase != self.REFINE else _LAMBDA_MIN
         _, y, info = lapack.dposv(Jf @ Jf.T + lam * _EYE3, r)
-        if info != 0 or not np.all(np.isfinite(y)):
+        if info != 0 or not np.isfinite(y).all():
             trial[:] = q
             return 0.0, 0.0
         np.dot(Jf.T, y, out=trial)
@@ -348,7 +348,7 @@ class GoalPosture:
         n_null = self.n - TASK_DIM
         if self.phase == self.REFINE and n_null > 0:
             _, _, Vt, info = lapack.dgesdd(J, compute_uv=1, full_matrices=1)
-            if info == 0 and np.all(np.isfinite(Vt)):
+            if info == 0 and np.isfinite(Vt).all():
                 nvec = Vt[TASK_DIM + self._iter % n_null]  # the last n − 3 rows span the null space of J
                 s = self._null_step(trial - q_ref, nvec, trial, lo, hi)
                 trial += nvec * s

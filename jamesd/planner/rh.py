@@ -119,7 +119,7 @@ class ReferencePlanner:
         if float(d @ d) > self.resync_m**2:
             self.reset(x_meas)
             self.resyncs += 1
-        if np.all(np.isfinite(target)):
+        if np.isfinite(target).all():
             self._target[:] = target
             self._has_target = True
             if new_target and self._tick != 0:  # a new target: plan on it now, a fresh planner step from here
@@ -127,7 +127,7 @@ class ReferencePlanner:
                 self.replans += 1
         else:
             self.bad_targets += 1
-        if target_velocity is not None and np.all(np.isfinite(target_velocity)):
+        if target_velocity is not None and np.isfinite(target_velocity).all():
             self._target_vel[:] = target_velocity
         else:
             self._target_vel.fill(0.0)
@@ -152,7 +152,7 @@ class ReferencePlanner:
         else:  # no valid target yet: hold still where the reference is
             self._xi_pos.fill(0.0)
         np.subtract(self._target_vel, self.xd_ref, out=self._xi_vel)
-        if np.any(np.abs(xi) > self._box):  # outside the trained box (NaN compares False): clip to it
+        if (np.abs(xi) > self._box).any():  # outside the trained box (NaN compares False): clip to it
             np.clip(xi, -self._box, self._box, out=xi)
             self.clipped += 1
         self.u[:] = self._mu0(xi)
