@@ -8,7 +8,7 @@ real daemon as ``jamesd --virtual`` builds it (:func:`jamesd.compose.build_daemo
 ``virtual`` channel, the real clock, real Zenoh listening on a free loopback port, multicast scouting off), and
 two helper processes that talk to it over Zenoh as a vision process would:
 
-* a **publisher** (:class:`jamesd.client.ArmClient`) that waits for the daemon to be active, then puts
+* a **publisher** (:class:`jamesd_client.ArmClient`) that waits for the daemon to be active, then puts
   ``--targets`` targets, each after a random pause of ``--gap-ms`` (so the puts fall at random phases of the
   loop's period), on a ±4 cm path around a reachable point, logging ``time.monotonic_ns()`` just before each
   put with its ``seq``; then it sends ``stop``;
@@ -92,7 +92,7 @@ def run_publisher(connect: str, prefix: str, n: int, gap_ms: tuple[float, float]
     """Wait for an active daemon, put ``n`` targets at random pauses, send ``stop``; the puts' (seq, ns).
     ``jump_m`` > 0: every target is moved ±jump_m/2 along x off the path, alternately (each one a new target)."""
     fifo = helper_fifo(fifo)
-    from jamesd.client import ArmClient
+    from jamesd_client import ArmClient
 
     arm = ArmClient((connect,), prefix)
     puts: list[tuple[int, int]] = []
@@ -131,8 +131,8 @@ def run_subscriber(connect: str, prefix: str, timeout_s: float, fifo: bool = Fal
     fifo = helper_fifo(fifo)
     import zenoh
 
-    from jamesd.client import client_config
     from jamesd.messages import MessageError, decode_state
+    from jamesd_client import client_config
 
     recs: list[tuple[int, float, int, float]] = []
     bad = [0]

@@ -6,7 +6,7 @@
 
 The daemon runs as the user runs it (`python -m jamesd.cli --virtual --record DIR`, Zenoh on a free loopback port,
 multicast scouting off) and stops itself with ``--duration``. This process publishes a target moving on a
-Lissajous path around a reachable point (±4 cm, periods 7 s and 11 s) at 30 Hz through :class:`jamesd.client.ArmClient`,
+Lissajous path around a reachable point (±4 cm, periods 7 s and 11 s) at 30 Hz through :class:`jamesd_client.ArmClient`,
 samples the daemon's resident memory (VmRSS from /proc) every ``--rss-interval`` seconds until three seconds before
 its ``--duration`` ends (not the shutdown: +8 MiB while stopping), and afterwards reads the
 recording: every tick's state (lateness, skipped periods, overruns, tracking error, faults) and the CAN log
@@ -38,10 +38,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import format_table, machine_info, machine_line, stats_us, write_json
 
 from jamesd.can.protocol import Codec
-from jamesd.client import ArmClient
 from jamesd.config import Config
 from jamesd.control.kinematics import ArmKinematics
 from jamesd.io.recorder import read_states
+from jamesd_client import ArmClient
 
 WARMUP_S = 60.0
 """RSS samples before this (s after the daemon became active) are warm-up, not growth."""

@@ -24,9 +24,9 @@ from typing import Any
 import can
 import numpy as np
 
-from jamesd.client import ArmClient
 from jamesd.config import Config
 from jamesd.control.kinematics import ArmKinematics
+from jamesd_client import ArmClient
 from tests.zenoh_helpers import endpoint, free_port
 
 POSITION_MOVE = 27

@@ -168,7 +168,7 @@ def test_the_fig7_example_vision_publisher_drives_the_daemon() -> None:
 
 def test_zenoh_config_file_and_connect_like_a_router_deployment(tmp_path: Path) -> None:
     """The daemon dials out (as to a zenohd router) from a Zenoh JSON5 file; this process listens."""
-    from jamesd.client import ArmClient
+    from jamesd_client import ArmClient
 
     ep = endpoint(free_port())
     zcfg = tmp_path / "zenoh.json5"

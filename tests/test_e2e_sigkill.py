@@ -118,8 +118,8 @@ def test_sigkill_previous_defaults_travel_within_band_plus_lookahead(sigkill: di
 
 def _inside_namespace(daemon_args: list[str]) -> dict[str, Any]:
     """The SIGKILL scenario; runs inside the private network namespace. Returns the measurements."""
-    from jamesd.client import ArmClient
     from jamesd.control.kinematics import ArmKinematics
+    from jamesd_client import ArmClient
     from tests.zenoh_helpers import endpoint, free_port
 
     subprocess.run(["ip", "link", "set", "lo", "up", "multicast", "on"], check=True)

@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from jamesd.client import ArmClient
 from jamesd.io.recorder import read_states
+from jamesd_client import ArmClient
 from tests.e2e_helpers import (
     TargetStreamer,
     assert_commands_safe,

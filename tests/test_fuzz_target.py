@@ -23,9 +23,9 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from jamesd.client import client_config
 from jamesd.io.zenoh import TargetSubscriber
 from jamesd.messages import MAX_TARGET_NORM_M, REASONS, MessageError, decode_command
+from jamesd_client import client_config
 
 EXAMPLES = int(os.environ.get("JAMESD_FUZZ_EXAMPLES", "10000"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None,

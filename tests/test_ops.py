@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from jamesd.client import ArmClient
+from jamesd_client import ArmClient
 from tests.zenoh_helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]

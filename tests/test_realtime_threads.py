@@ -14,10 +14,10 @@ import time
 
 import pytest
 
-from jamesd.client import ArmClient
 from jamesd.config import ZenohConfig
 from jamesd.io.zenoh import ZENOH_RUNTIME_THREAD, ZenohIO
 from jamesd.loop import process_threads, set_thread_fifo
+from jamesd_client import ArmClient
 from tests.zenoh_helpers import endpoint, free_port
 
 

@@ -252,7 +252,7 @@ def _check_the_kept_recording(rec: Path, tmp_path: Path) -> None:
 @needs_tmpfs
 def test_jamesd_virtual_record_on_a_full_disk_keeps_controlling_the_arm(tmp_path: Path) -> None:
     """The user's path: `jamesd --virtual --record DIR` on a 200 KiB filesystem, with a target stream."""
-    from jamesd.client import ArmClient
+    from jamesd_client import ArmClient
     from tests.zenoh_helpers import endpoint, free_port
 
     ep = endpoint(free_port())

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from jamesd.client import ArmClient
+from jamesd_client import ArmClient
 from tests.test_secure_profile import make_credentials
 from tests.zenoh_helpers import endpoint, free_port
 

@@ -171,7 +171,7 @@ def test_a_valid_target_is_pending_until_the_loop_takes_it() -> None:
 
 def test_set_realtime_puts_the_callback_threads_on_sched_fifo() -> None:
     """With the loop on SCHED_FIFO, the threads that run the callbacks (and hold the GIL meanwhile) are too."""
-    from jamesd.client import ArmClient
+    from jamesd_client import ArmClient
 
     ep = endpoint(free_port())
     io = ZenohIO(ZenohConfig(listen=(ep,), prefix="rt/arm"))

@@ -12,10 +12,10 @@ import msgpack
 import pytest
 import zenoh
 
-from jamesd.client import ArmClient
 from jamesd.config import ZenohConfig
 from jamesd.io.zenoh import ZenohIO, ZenohSetupError, make_config
 from jamesd.messages import StateEncoder, encode_target
+from jamesd_client import ArmClient
 from tests.zenoh_helpers import endpoint, free_port
 
 
@@ -118,21 +118,23 @@ def test_state_published_and_decoded_by_client(pair) -> None:
     assert io.state.published >= 5
 
 
-def test_offer_is_fast_enough_for_the_tick(pair) -> None:
+def test_a_burst_of_offers_leaves_the_newest_pending(pair) -> None:
+    """1000 targets between two polls: every one validated and counted, the newest taken (its speed:
+    benchmarks/target_flood.py)."""
     io, _ = pair
-    payload = encode_target((0.1, 0.2, -0.3))
-    t = time.perf_counter()
-    for _ in range(1000):
-        io.target.offer(payload)
-    per_call_us = (time.perf_counter() - t) * 1e3
-    assert per_call_us < 200.0  # decoding a target is a small fraction of a 5 ms tick
+    inbox = io.target
+    for i in range(1000):
+        assert inbox.offer(encode_target((0.1, 0.2, -0.3 + 1e-4 * i), seq=i))
+    assert inbox.accepted >= 1000 and inbox.superseded >= 999
+    assert inbox.poll() and inbox.seq == 999 and inbox.p[2] == -0.3 + 1e-4 * 999
+    assert not inbox.poll()
 
 
 def test_port_in_use_is_a_clear_error() -> None:
     ep = endpoint(free_port())
     io = ZenohIO(dataclasses.replace(ZenohConfig(), listen=(ep,)))
     try:
-        with pytest.raises(ZenohSetupError, match="cannot open Zenoh session"):
+        with pytest.raises(ZenohSetupError, match=r"the Zenoh endpoint tcp/127\.0\.0\.1:\d+ is already in use"):
             ZenohIO(dataclasses.replace(ZenohConfig(), listen=(ep,)))
     finally:
         io.close()
@@ -140,7 +142,7 @@ def test_port_in_use_is_a_clear_error() -> None:
 
 
 def test_client_listens_nowhere_by_default() -> None:
-    from jamesd.client import client_config
+    from jamesd_client import client_config
 
     cfg = client_config(("tcp/127.0.0.1:7447",))
     assert json.loads(cfg.get_json("listen/endpoints")) == []

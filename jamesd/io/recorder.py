@@ -265,21 +265,22 @@ class Recorder:
                 log.error("could not write %s: %s", path, exc)
 
 
-def _floats(a: np.ndarray) -> list[float]:
+def _plain(a: np.ndarray) -> list[float]:
+    """An array [n] as a list of Python floats (what msgpack writes)."""
     return [float(v) for v in a]
 
 
 def tick_input_record(inp: TickInput) -> dict[str, Any]:
     """A :class:`TickInput` as plain data (floats exact: msgpack keeps float64 bit for bit)."""
-    return {"q": _floats(inp.q), "qd": _floats(inp.qd),
-            "target": None if inp.target is None else _floats(inp.target), "dt": float(inp.dt),
+    return {"q": _plain(inp.q), "qd": _plain(inp.qd),
+            "target": None if inp.target is None else _plain(inp.target), "dt": float(inp.dt),
             "mode": str(inp.mode), "target_time": None if inp.target_time is None else float(inp.target_time)}
 
 
 def tick_output_record(out: TickOutput) -> dict[str, Any]:
     """The replayable part of a :class:`TickOutput` (everything but the phase times) as plain data."""
-    return {"qd_cmd": _floats(out.qd_cmd), "q_cmd": _floats(out.q_cmd), "x": _floats(out.x),
-            "x_ref": _floats(out.x_ref), "xd_ref": _floats(out.xd_ref), "result": str(out.result),
+    return {"qd_cmd": _plain(out.qd_cmd), "q_cmd": _plain(out.q_cmd), "x": _plain(out.x),
+            "x_ref": _plain(out.x_ref), "xd_ref": _plain(out.xd_ref), "result": str(out.result),
             "reachable": out.reachable, "saturated": bool(out.saturated), "fault": out.fault}
 
 
