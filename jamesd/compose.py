@@ -22,6 +22,7 @@ from jamesd.config import Config, beyond_rating
 from jamesd.control.controller import Controller, PlannerWeights
 from jamesd.control.ik import ReachabilityCheck
 from jamesd.control.kinematics import ArmKinematics, KinematicsError
+from jamesd.control.warmup import warm_up
 from jamesd.daemon import Daemon, StartupError
 from jamesd.io.recorder import Recorder, sha256_file
 from jamesd.loop import LoopStats, RateClock, SimulatedTime
@@ -201,6 +202,11 @@ def build_daemon(cfg: Config, opts: RunOptions) -> Daemon:
     try:
         plant = open_plant(cfg, opts, recorder.can_log if recorder else None)
         controller = build_controller(cfg, net, plant.hold_s)
+        t0 = time.perf_counter()
+        ticks = warm_up(lambda: build_controller(cfg, net, plant.hold_s), period_s)
+        logging.getLogger("jamesd").info("controller warm-up: %d ticks of a throwaway controller in %.0f ms (the "
+                                         "numerical libraries' first calls, before the real-time setup)", ticks,
+                                         (time.perf_counter() - t0) * 1e3)
         try:
             link = ZenohIO(cfg.zenoh)
         except ZenohSetupError as exc:
