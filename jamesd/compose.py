@@ -204,9 +204,9 @@ def build_daemon(cfg: Config, opts: RunOptions) -> Daemon:
         controller = build_controller(cfg, net, plant.hold_s)
         t0 = time.perf_counter()
         ticks = warm_up(lambda: build_controller(cfg, net, plant.hold_s), period_s)
-        logging.getLogger("jamesd").info("controller warm-up: %d ticks of a throwaway controller in %.0f ms (the "
+        logging.getLogger("jamesd").info("controller warm-up: %d ticks of a throwaway controller in %.3f s (the "
                                          "numerical libraries' first calls, before the real-time setup)", ticks,
-                                         (time.perf_counter() - t0) * 1e3)
+                                         time.perf_counter() - t0)
         try:
             link = ZenohIO(cfg.zenoh)
         except ZenohSetupError as exc:
