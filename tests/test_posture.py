@@ -111,7 +111,10 @@ def test_the_work_per_update_is_bounded() -> None:
     assert goal.converged
     before = goal.evaluations
     goal.update(KIN.fk(qg), q0)
-    assert goal.evaluations - before == 1  # converged: one evaluation per tick
+    assert goal.evaluations - before == 0  # converged on the same target: nothing to evaluate
+    q = goal.q.copy()
+    goal.update(KIN.fk(qg) + np.array([1e-4, 0.0, 0.0]), q0)  # the target moved a little: tracked again
+    assert 1 <= goal.evaluations - before <= 3 and not np.array_equal(goal.q, q)
 
 
 def test_a_slowly_moving_target_is_followed_smoothly() -> None:

@@ -112,7 +112,8 @@ class GoalPosture:
         q_min, q_max: the joint limits [n] (rad).
         margin_rad: the search stays this far inside the limits while that reaches the target (rad; the safety
             layer's deceleration margin).
-        evaluations_per_tick: kinematics evaluations per :meth:`update` (the work bound); 1 once converged.
+        evaluations_per_tick: kinematics evaluations per :meth:`update` (the work bound); none once converged
+            (until the target moves).
         restart_m: a target that jumps farther than this starts a new search from the planned posture (m).
         tol_m: the hand within this of the target counts as reached (m).
         trust_rad: the largest joint step of one iteration (rad).
@@ -212,7 +213,7 @@ class GoalPosture:
                 self.residual_m = math.sqrt(float(r @ r))
                 self._propose(q_ref)
             self.converged = False
-        budget = 1 if self.converged else self.evaluations_per_tick
+        budget = 0 if self.converged else self.evaluations_per_tick  # converged on an unmoved target: nothing to do
         for _ in range(budget):
             self._iterate(q_ref)
         return self.q
