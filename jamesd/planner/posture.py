@@ -34,6 +34,8 @@ from typing import Protocol
 import numpy as np
 from scipy.linalg import lapack
 
+from jamesd.control.ik import halton  # the seeds: the reachability check's quasi-random postures
+
 TASK_DIM = 3  # the hand position (m)
 _EYE3 = np.eye(TASK_DIM)
 _LAMBDA_START = 1e-4  # initial LM damping λ (m², added to J Jᵀ)
@@ -71,23 +73,6 @@ def minimax_line(d: np.ndarray, n: np.ndarray, s_lo: float, s_hi: float) -> floa
     cand = np.concatenate([s, [s_lo, s_hi]])
     vals = np.abs(d[None, :] + cand[:, None] * n[None, :]).max(axis=1)
     return float(cand[int(np.argmin(vals))])
-
-
-def halton(count: int, dim: int) -> np.ndarray:
-    """The first ``count`` points of the Halton sequence in [0, 1)^dim (radical inverses in the first primes)."""
-    primes = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
-    if dim > len(primes):
-        raise ValueError(f"halton: at most {len(primes)} dimensions")
-    out = np.zeros((count, dim))
-    for j, base in enumerate(primes[:dim]):
-        for i in range(count):
-            k, f, r = i + 1, 1.0, 0.0  # skip the origin
-            while k > 0:
-                f /= base
-                r += f * (k % base)
-                k //= base
-            out[i, j] = r
-    return out
 
 
 class GoalPosture:
