@@ -104,26 +104,20 @@ def load_weights(cfg: Config) -> PlannerWeights:
     path = weights_path(cfg)
     if path is None:
         return None
-    period_s = cfg.loop.period_ms * 1e-3
-    if cfg.planner.kind == "joint":
-        try:
-            jnet = joint.load(path)
-            joint.check_arm(jnet, cfg.robot)
-        except (joint.JointWeightsError, OSError) as exc:
-            raise StartupError(f"joint planner weights: {exc}") from None
-        try:
-            joint.ticks_per_step(jnet.dt, period_s)
-        except joint.JointWeightsError:
-            raise _period_error(cfg, jnet.dt, path) from None
-        return jnet
+    net: joint.JointNetwork | network.Network
     try:
-        net = network.load(path)
-        network.require_certified(net, cfg.planner.allow_uncertified, str(path))
-    except network.WeightsError as exc:
-        raise StartupError(f"planner weights: {exc}") from None
+        if cfg.planner.kind == "joint":
+            net = joint.load(path)
+            joint.check_arm(net, cfg.robot)
+        else:
+            net = network.load(path)
+            network.require_certified(net, cfg.planner.allow_uncertified, str(path))
+    except (joint.JointWeightsError, network.WeightsError, OSError) as exc:
+        raise StartupError(f"{'joint planner' if cfg.planner.kind == 'joint' else 'planner'} weights: {exc}") from None
+    fits = joint.ticks_per_step if cfg.planner.kind == "joint" else network.ticks_per_step
     try:
-        network.ticks_per_step(net.dt, period_s)
-    except network.WeightsError:
+        fits(net.dt, cfg.loop.period_ms * 1e-3)
+    except (joint.JointWeightsError, network.WeightsError):
         raise _period_error(cfg, net.dt, path) from None
     return net
 
