@@ -267,7 +267,7 @@ class PlannerConfig:
     allow_uncertified: bool = False
     ik_accel_deg_s2: float = 400.0
     ik_jerk_deg_s3: float = 4000.0
-    ik_evaluations_per_tick: int = 4
+    ik_evaluations_per_tick: int = 2
     ik_feedback: float = 5.0
     target_window_s: float = 0.25
     target_jump_m: float = 0.02

@@ -66,10 +66,9 @@ def minimax_line(d: np.ndarray, n: np.ndarray, s_lo: float, s_hi: float) -> floa
     b = np.concatenate([d, -d])
     da = a[:, None] - a[None, :]
     db = b[None, :] - b[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = db / da
-    s = s[np.isfinite(s)]
-    s = s[(s > s_lo) & (s < s_hi)]
+    crossing = da != 0.0  # parallel lines never cross (and no division by 0: no np.errstate, ~10 µs a call)
+    s = db[crossing] / da[crossing]
+    s = s[(s > s_lo) & (s < s_hi)]  # (NaN compares False)
     cand = np.concatenate([s, [s_lo, s_hi]])
     vals = np.abs(d[None, :] + cand[:, None] * n[None, :]).max(axis=1)
     return float(cand[int(np.argmin(vals))])
@@ -161,7 +160,8 @@ class GoalPosture:
         self._started = False
         self._evaluated = False  # q has been evaluated (x, J, residual_m hold for it)
         self._iter = 0  # iterations in this phase (which null-space direction is next)
-        self._pinv = np.zeros((n, TASK_DIM))  # the damped pseudo-inverse at q (rad/m)
+        self._pinv = np.zeros((n, TASK_DIM))  # the damped pseudo-inverse at q (rad/m), when _pinv_valid
+        self._pinv_valid = False  # computed when goal_velocity asks for it, not at every accepted search step
         self.phase = self.SEARCH
         self.residual_m = math.inf
         self.ready = False
@@ -206,6 +206,9 @@ class GoalPosture:
     def goal_velocity(self, target_velocity: np.ndarray, out: np.ndarray) -> np.ndarray:
         """The goal posture's velocity [n] (rad/s) for a target moving at ``target_velocity`` [3] (m/s): the
         damped pseudo-inverse at the goal times it (the minimum-norm joint velocity), written into ``out``."""
+        if not self._pinv_valid:
+            self._pseudo_inverse()
+            self._pinv_valid = True
         np.dot(self._pinv, target_velocity, out=out)
         return out
 
@@ -265,7 +268,7 @@ class GoalPosture:
             self._J[:] = J
             self.residual_m = res
             self._evaluated = True
-            self._pseudo_inverse()
+            self._pinv_valid = False  # a new accepted posture: its pseudo-inverse when goal_velocity asks
             if res < self._best_res:
                 self._best_res = res
                 self._best_q[:] = self.q
@@ -349,12 +352,12 @@ class GoalPosture:
         if big < 1e-12:
             return 0.0
         s_lo, s_hi = -self._null_trust / big, self._null_trust / big
-        moving = np.abs(nvec) > 1e-12
-        with np.errstate(divide="ignore", invalid="ignore"):
-            a = (lo - qt) / nvec
-            b = (hi - qt) / nvec
-        s_lo = max(s_lo, float(np.minimum(a, b)[moving].max()))
-        s_hi = min(s_hi, float(np.maximum(a, b)[moving].min()))
+        moving = np.abs(nvec) > 1e-12  # (the largest is: at least one)
+        nm = nvec[moving]
+        a = (lo[moving] - qt[moving]) / nm
+        b = (hi[moving] - qt[moving]) / nm
+        s_lo = max(s_lo, float(np.minimum(a, b).max()))
+        s_hi = min(s_hi, float(np.maximum(a, b).min()))
         if not s_lo <= s_hi:
             return 0.0
         return minimax_line(d, nvec, s_lo, s_hi)
