@@ -129,10 +129,7 @@ class CommandInbox:
         try:
             cmd = decode_command(payload)
         except MessageError as exc:
-            with self._lock:
-                self.rejected += 1
-            if self._warn.ready(self._clock_ns()) >= 0:
-                log.warning("rejected command payload on %s: %s", self.key, exc)
+            self.reject(exc)
             return False
         with self._lock:
             if len(self._pending) >= self._capacity:
@@ -140,6 +137,13 @@ class CommandInbox:
                 self.dropped += 1
             self._pending.append(cmd)
         return True
+
+    def reject(self, exc: MessageError) -> None:
+        """Count (and, throttled, log) one invalid payload."""
+        with self._lock:
+            self.rejected += 1
+        if self._warn.ready(self._clock_ns()) >= 0:
+            log.warning("rejected command payload on %s: %s", self.key, exc)
 
     def poll(self) -> str | None:
         """The next valid command, or None when none is waiting (the loop's)."""

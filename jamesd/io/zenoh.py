@@ -135,27 +135,27 @@ def _too_large(n: int) -> MessageError:
     return MessageError(R_TOO_LARGE, f"{n} bytes > {MAX_PAYLOAD_BYTES}")
 
 
-class TargetSubscriber(TargetInbox):
-    """The target subscriber (``PREFIX/target``): every sample validated in Zenoh's callback (:class:`TargetInbox`),
-    the newest valid one taken by the loop's :meth:`poll` once per tick."""
+class _Subscription:
+    """Zenoh's side of an inbox (mixed in before :class:`TargetInbox` or :class:`CommandInbox`): every sample is
+    size-checked and offered to the inbox in Zenoh's callback, which never raises (Zenoh would only print it)."""
 
-    def __init__(self, session: zenoh.Session, key: str, warn_interval_s: float = 1.0,
-                 threads: _CallbackThreads | None = None) -> None:
-        super().__init__(key, warn_interval_s)
+    callback_errors: int
+
+    def _subscribe(self, session: zenoh.Session, key: str, threads: _CallbackThreads | None) -> None:
         self.callback_errors = 0
         self._threads = threads or _CallbackThreads()
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh's thread: size check, validation, counting; never raises (Zenoh would only print it)."""
+        """Zenoh's thread: size check, validation, counting."""
         try:
             self._threads.enter()
             payload = sample.payload
             n = len(payload)
             if n > MAX_PAYLOAD_BYTES:  # not even copied
-                self.reject(_too_large(n))
+                self.reject(_too_large(n))  # type: ignore[attr-defined]
             else:
-                self.offer(payload.to_bytes())
+                self.offer(payload.to_bytes())  # type: ignore[attr-defined]
         except Exception:
             self.callback_errors += 1
 
@@ -164,32 +164,23 @@ class TargetSubscriber(TargetInbox):
         self._sub.undeclare()
 
 
-class CommandSubscriber(CommandInbox):
+class TargetSubscriber(_Subscription, TargetInbox):
+    """The target subscriber (``PREFIX/target``): every sample validated in Zenoh's callback (:class:`TargetInbox`),
+    the newest valid one taken by the loop's :meth:`poll` once per tick."""
+
+    def __init__(self, session: zenoh.Session, key: str, warn_interval_s: float = 1.0,
+                 threads: _CallbackThreads | None = None) -> None:
+        TargetInbox.__init__(self, key, warn_interval_s)
+        self._subscribe(session, key, threads)
+
+
+class CommandSubscriber(_Subscription, CommandInbox):
     """Operator commands (``PREFIX/command``): validated in Zenoh's callback, kept in order for the loop."""
 
     def __init__(self, session: zenoh.Session, key: str, capacity: int = 16,
                  threads: _CallbackThreads | None = None) -> None:
-        super().__init__(key, capacity=capacity)
-        self.callback_errors = 0
-        self._threads = threads or _CallbackThreads()
-        self._sub = session.declare_subscriber(key, self._on_sample)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            self._threads.enter()
-            payload = sample.payload
-            n = len(payload)
-            if n > MAX_PAYLOAD_BYTES:
-                with self._lock:
-                    self.rejected += 1
-            else:
-                self.offer(payload.to_bytes())
-        except Exception:
-            self.callback_errors += 1
-
-    def close(self) -> None:
-        """Undeclare the subscriber."""
-        self._sub.undeclare()
+        CommandInbox.__init__(self, key, capacity=capacity)
+        self._subscribe(session, key, threads)
 
 
 class StatePublisher:
