@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -202,6 +203,22 @@ def test_paper_sized_run_with_weighted_and_rh_samples_reproduces_the_previous_ch
     result = erim.train(PAPER, cfg)
     assert result.running_cost == pytest.approx(746.9996993099089, rel=1e-9)
     assert erim.heldout_cost(result.theta, PAPER, n=500) == pytest.approx(741.9017412866156, rel=1e-9)
+
+
+def test_a_slow_worker_start_gives_the_same_parameters(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The second worker starts from the initial parameters even when its process starts after the first worker
+    has run its first block and shared its state (seen under load in CI: a different result, same seed)."""
+    p = PAPER.replace(name="small", N=10, nu=8)
+    cfg = erim.TrainConfig(samples=2_000, batch=20, lr=3e-3, lr_final=3e-4, workers=2, sync_every=10, seed=3)
+    reference = erim.train(p, cfg).theta
+    child = erim._child
+
+    def slow_child(*args: object) -> None:
+        time.sleep(1.0)  # the first worker's first block (10 steps) ends well before this
+        child(*args)
+
+    monkeypatch.setattr(erim, "_child", slow_child)
+    np.testing.assert_array_equal(erim.train(p, cfg).theta, reference)
 
 
 def test_two_workers_average_parameters_and_train() -> None:

@@ -654,14 +654,16 @@ def rh_states(theta: np.ndarray, p: Preset, rng: np.random.Generator, n: int, ho
 
 
 def _child(p: Preset, cfg: TrainConfig, rank: int, shm_name: str, size: int, start_step: int,
-           barrier: Any) -> None:
-    """Entry point of worker process ``rank`` >= 1 (parameter averaging through the shared block)."""
+           barrier: Any, state0: np.ndarray) -> None:
+    """Entry point of worker process ``rank`` >= 1 (parameter averaging through the shared block), starting from
+    ``state0`` (the parameters and optimiser moments at the start: the shared rows may already hold the first
+    worker's state after its first block when a slow fork gets here)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and tells us to stop
     shm = shared_memory.SharedMemory(name=shm_name)
     try:
         W = cfg.workers
         rows = np.ndarray((W + 1, size), dtype=float, buffer=shm.buf)  # rows 0..W-1 states, row W control
-        state = rows[0].copy()
+        state = state0.copy()
 
         def sync(step: int, cost: float) -> bool:
             rows[rank] = state
@@ -733,7 +735,8 @@ def train(p: Preset, cfg: TrainConfig, checkpoint: str | Path | None = None, pro
             rows[cfg.workers] = 0.0
             barrier = ctx.Barrier(cfg.workers)
             for r in range(1, cfg.workers):
-                pr = ctx.Process(target=_child, args=(p, cfg, r, shm.name, size, start_step, barrier), daemon=True)
+                pr = ctx.Process(target=_child, args=(p, cfg, r, shm.name, size, start_step, barrier, state.copy()),
+                                 daemon=True)
                 pr.start()
                 procs.append(pr)
             W = cfg.workers
