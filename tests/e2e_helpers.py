@@ -295,3 +295,15 @@ class TargetStreamer(threading.Thread):
     def stop(self) -> None:
         self.stop_ev.set()
         self.join(2.0)
+
+
+def stop_all(*procs: subprocess.Popen | None) -> None:
+    """Terminate the processes still running (killed after 10 s), in order."""
+    for proc in procs:
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from jamesd_client import ArmClient
+from tests.e2e_helpers import stop_all
 from tests.zenoh_helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,12 +120,5 @@ def test_vision_robot_and_monitor_through_a_router_on_loopback(tmp_path: Path) -
         err = daemon.communicate()[1]
         assert "Zenoh listening on no endpoint (connect only)" in err  # a client of the router
     finally:
-        for proc in (daemon, router):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(5)
+        stop_all(daemon, router)
     assert router.returncode == 0

@@ -16,6 +16,7 @@ import pytest
 import zenoh
 
 from jamesd_client import ArmClient
+from tests.e2e_helpers import stop_all
 from tests.test_secure_profile import make_credentials
 from tests.zenoh_helpers import endpoint, free_port
 
@@ -56,17 +57,6 @@ def client_when_up(config_file: Path, proc: subprocess.Popen, timeout: float = 6
 
 def run(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True, timeout=60, env=ENV)
-
-
-def stop_all(*procs: subprocess.Popen | None) -> None:
-    for proc in procs:
-        if proc is not None and proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
 
 
 @pytest.mark.slow

@@ -21,6 +21,7 @@ leave, so a bad target is a ``MessageError`` here rather than a silent rejection
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import time
@@ -32,6 +33,32 @@ import zenoh
 from jamesd_client.messages import MessageError, decode_state, encode_command, encode_target
 
 DEFAULT_CONNECT: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+
+
+def not_following(st: dict[str, Any]) -> str | None:
+    """Why the daemon whose state message this is follows no target: a fault, a mode other than active, an
+    operator hold; None when it follows (ArmClient.reach and jamesd-target say it in these words)."""
+    if st.get("faults"):
+        return f"the daemon is in {st['mode']}: {'; '.join(st['faults'])}"
+    if st.get("mode") != "active":
+        return f"the daemon is {st.get('mode')}, not active"
+    if st.get("held"):
+        return "the daemon is held (jamesd-ctl resume)"
+    return None
+
+
+def add_connection_arguments(ap: argparse.ArgumentParser) -> None:
+    """The command-line tools' ``--connect``, ``--zenoh-config`` and ``--prefix``."""
+    ap.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help=f"Zenoh endpoint of the daemon or a router (default {DEFAULT_CONNECT[0]}); repeatable")
+    ap.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file (routers, TLS)")
+    ap.add_argument("--prefix", default="james/arm", help="the daemon's key prefix (default james/arm)")
+
+
+def connection_endpoints(args: argparse.Namespace) -> tuple[str, ...]:
+    """The endpoints those arguments name: ``--connect``, else none with ``--zenoh-config`` (the file says), else
+    the default."""
+    return tuple(args.connect) if args.connect else (() if args.zenoh_config else DEFAULT_CONNECT)
 
 
 def client_config(connect: Sequence[str] = DEFAULT_CONNECT, listen: Sequence[str] = (), mode: str = "peer",
@@ -156,12 +183,8 @@ class ArmClient:
     def _why(last: dict[str, Any] | None, ours: dict[str, Any] | None) -> str:
         if last is None:
             return "no state message from the daemon"
-        if last.get("faults"):
-            return f"the daemon is in {last['mode']} ({'; '.join(last['faults'])})"
-        if last.get("mode") != "active":
-            return f"the daemon is {last.get('mode')}"
-        if last.get("held"):
-            return "the daemon is held (jamesd-ctl resume)"
+        if (why := not_following(last)) is not None:
+            return why
         if ours is None:
             return "the daemon never took the target (another target replaced it, or it was rejected)"
         err = ours.get("err")

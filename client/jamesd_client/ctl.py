@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from jamesd_client.client import DEFAULT_CONNECT, ArmClient
+from jamesd_client.client import ArmClient, add_connection_arguments, connection_endpoints
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -40,10 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  epilog="Exit status: 0 done, 1 no daemon or not obeyed, 2 usage error.")
     ap.add_argument("command", choices=COMMANDS, help="hold, resume, stop or status")
     ap.add_argument("--json", action="store_true", help="status: print the newest state message as JSON")
-    ap.add_argument("--connect", action="append", metavar="ENDPOINT",
-                    help=f"Zenoh endpoint of the daemon or a router (default {DEFAULT_CONNECT[0]}); repeatable")
-    ap.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file (routers, TLS)")
-    ap.add_argument("--prefix", default="james/arm", help="the daemon's key prefix (default james/arm)")
+    add_connection_arguments(ap)
     ap.add_argument("--timeout", type=float, default=3.0, metavar="S",
                     help="seconds to wait for the daemon and for the result (default 3; stop: twice that)")
     return ap
@@ -124,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--timeout must be > 0 seconds")
     if args.json and args.command != "status":
         ap.error("--json goes with status")
-    connect = tuple(args.connect) if args.connect else (() if args.zenoh_config else DEFAULT_CONNECT)
+    connect = connection_endpoints(args)
     where = ", ".join(connect) or args.zenoh_config
     try:
         arm = ArmClient(connect, args.prefix, config_file=args.zenoh_config)

@@ -16,7 +16,13 @@ import sys
 import time
 from typing import Any
 
-from jamesd_client.client import DEFAULT_CONNECT, ArmClient, is_this_target
+from jamesd_client.client import (
+    ArmClient,
+    add_connection_arguments,
+    connection_endpoints,
+    is_this_target,
+    not_following,
+)
 from jamesd_client.messages import MessageError, encode_target
 
 EXIT_OK = 0
@@ -39,10 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--repeat", type=float, metavar="HZ", default=0.0, help="republish at HZ until stopped")
     ap.add_argument("--count", type=int, default=0, help="with --repeat: stop after N messages")
     ap.add_argument("--duration", type=float, default=0.0, help="with --repeat: stop after S seconds")
-    ap.add_argument("--connect", action="append", metavar="ENDPOINT",
-                    help=f"Zenoh endpoint of the daemon or a router (default {DEFAULT_CONNECT[0]}); repeatable")
-    ap.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
-    ap.add_argument("--prefix", default="james/arm", help="key prefix (default james/arm)")
+    add_connection_arguments(ap)
     ap.add_argument("--wait", type=float, default=3.0, metavar="S",
                     help="seconds to wait for the daemon, and again for its state to echo the target (default 3)")
     return ap
@@ -52,12 +55,8 @@ def verdict(st: dict[str, Any] | None) -> str | None:
     """Why a state that echoes the target does not mean "followed" (None: it does)."""
     if st is None:
         return "the daemon's state never echoed the target (not taken: rejected, or replaced by another target)"
-    if st.get("faults"):
-        return f"the daemon is in {st['mode']}: {'; '.join(st['faults'])}"
-    if st.get("mode") != "active":
-        return f"the daemon is {st.get('mode')}, not active"
-    if st.get("held"):
-        return "the daemon took the target but is held (jamesd-ctl resume)"
+    if (why := not_following(st)) is not None:
+        return why
     if st.get("reachable") is False:
         return "the daemon took the target but it is not reachable inside the joint limits"
     return None
@@ -86,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.wait > 0:
         print("jamesd-target: --wait must be > 0 seconds", file=sys.stderr)
         return EXIT_USAGE
-    connect = tuple(args.connect) if args.connect else (() if args.zenoh_config else DEFAULT_CONNECT)
+    connect = connection_endpoints(args)
     where = ", ".join(connect) or args.zenoh_config
     try:
         arm = ArmClient(connect, args.prefix, config_file=args.zenoh_config)
